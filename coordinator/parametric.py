@@ -1,0 +1,347 @@
+"""Parametric coordination: damped Newton on the piecewise-quadratic dual (report sec. 5.3-5.4).
+
+The coordinator sees only what agents send. Each round it asks the agents
+whose pieces do not contain the current lambda for a new piece, sums the
+pieces, and takes a Newton step. If the undamped step stays inside the
+intersection of all regions, the step lands exactly on the dual optimum and
+the affine laws give the exact primal solution. Otherwise a line search on
+the concave dual (evaluated exactly through the pieces at each trial point)
+chooses the step; a trial point only costs the re-solves of the agents whose
+regions it leaves.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from agents.errors import AgentError
+from agents.piece import DualPiece, PrimalReport
+from coordinator.dual_model import DualModel, newton_direction
+from coordinator.result import SolveResult
+from coordinator.transport import AgentTransport
+
+
+@dataclass(frozen=True)
+class ParametricSettings:
+    """Settings of the parametric coordinator.
+
+    Attributes
+    ----------
+    max_iterations : int
+        Maximum coordination rounds (rounds in which some agent is re-solved).
+    region_tol : float
+        Scaled tolerance of region membership.
+    gradient_tol : float
+        Coupling residual (scaled by ``1 + max|n|``) accepted as optimal when
+        the exact test fails only by rounding.
+    armijo : float
+        Sufficient-increase constant of the line search.
+    hessian_reg : float
+        Relative regularization of the dual Hessian (singular directions only matter).
+    max_prox_rounds : int
+        Proximal re-centring rounds when some agent's Hessian is singular.
+    prox_tol : float
+        Centre movement (scaled) below which proximal rounds stop.
+    divergence_bound : float
+        ``max|lambda|`` beyond which the dual is declared unbounded (primal infeasible).
+    """
+
+    max_iterations: int = 500
+    region_tol: float = 1e-9
+    gradient_tol: float = 1e-10
+    armijo: float = 1e-4
+    hessian_reg: float = 1e-11
+    max_prox_rounds: int = 100
+    prox_tol: float = 1e-10
+    divergence_bound: float = 1e12
+
+
+@dataclass
+class _Counters:
+    rounds: int = 0
+    effective: float = 0.0
+    agent_solves: int = 0
+    coordinator_time_s: float = 0.0
+    agent_wall_s: float = 0.0
+    trace: list[dict[str, Any]] = field(default_factory=list)
+
+
+class _Infeasible(Exception):
+    """The dual is unbounded along a certified ray: the coupled problem is infeasible."""
+
+
+class _IterationLimit(Exception):
+    pass
+
+
+ProgressCallback = Callable[[dict[str, Any]], None]
+
+
+class ParametricCoordinator:
+    """Coordinator of one problem over one transport.
+
+    Parameters
+    ----------
+    transport : AgentTransport
+        Channel to the agents.
+    n : (k,) ndarray
+        Coupling right-hand side.
+    settings : ParametricSettings, optional
+        Coordinator settings.
+    progress : callable, optional
+        Called with a dict after every round (``iteration``, ``resolved``,
+        ``residual``, ``dual``).
+    """
+
+    def __init__(
+        self,
+        transport: AgentTransport,
+        n: np.ndarray,
+        settings: ParametricSettings | None = None,
+        progress: ProgressCallback | None = None,
+    ) -> None:
+        self.transport = transport
+        self.settings = settings or ParametricSettings()
+        self.names = transport.names
+        self.model = DualModel(transport.rows, n, self.settings.region_tol)
+        self.n = self.model.n
+        self.progress = progress
+        self._grad_scale = 1.0 + float(np.max(np.abs(self.n), initial=0.0))
+
+    # -- agent rounds -------------------------------------------------------------
+
+    def _request(self, lam: np.ndarray, names: list[str], counters: _Counters) -> None:
+        if not names:
+            return
+        if counters.rounds >= self.settings.max_iterations:
+            raise _IterationLimit
+        t0 = time.perf_counter()
+        rows = self.model.rows
+        replies = self.transport.call("piece", {name: (lam[rows[name]],) for name in names})
+        counters.agent_wall_s += time.perf_counter() - t0
+        for piece in replies.values():
+            self.model.add(piece)
+        counters.rounds += 1
+        counters.effective += len(names) / len(self.names)
+        counters.agent_solves += len(names)
+
+    def _pieces(self, lam: np.ndarray, counters: _Counters) -> dict[str, DualPiece]:
+        pieces, missing = self.model.pieces_at(lam)
+        self._request(lam, missing, counters)
+        if missing:
+            pieces, still = self.model.pieces_at(lam)
+            for name in still:
+                # A piece must contain the point it was computed at; accept it on rounding.
+                pieces[name] = self.model.newest(name)
+        return pieces
+
+    # -- Newton loop ----------------------------------------------------------------
+
+    def _newton(self, lam: np.ndarray, counters: _Counters) -> tuple[np.ndarray, dict[str, DualPiece]]:
+        s = self.settings
+        pieces = self._pieces(lam, counters)
+        while True:
+            t0 = time.perf_counter()
+            grad = self.model.gradient(pieces, lam)
+            value = self.model.value(pieces, lam)
+            residual = float(np.max(np.abs(grad), initial=0.0))
+            counters.trace.append(
+                {"iteration": counters.rounds, "dual": value, "residual": residual}
+            )
+            if self.progress is not None:
+                self.progress(
+                    {"iteration": counters.rounds, "dual": value, "residual": residual,
+                     "effective": counters.effective}
+                )
+            if residual <= s.gradient_tol * self._grad_scale:
+                counters.coordinator_time_s += time.perf_counter() - t0
+                return lam, pieces
+            neg_hess = self.model.negative_hessian(pieces)
+            d = newton_direction(neg_hess, grad, s.hessian_reg)
+            t_max = self.model.max_step(pieces, lam, d)
+            slope = float(grad @ d)
+            if t_max >= 1.0:
+                candidate = lam + d
+                cand_grad = self.model.gradient(pieces, candidate)
+                if np.max(np.abs(cand_grad)) <= s.gradient_tol * self._grad_scale:
+                    counters.coordinator_time_s += time.perf_counter() - t0
+                    return candidate, pieces
+                curvature = self.model.curvature(pieces, d)
+                if np.isinf(t_max) and slope > 0 and abs(curvature) <= 1e-9 * abs(slope):
+                    raise _Infeasible(
+                        "the dual increases without bound along a ray inside every "
+                        "agent's region (coupling constraints cannot be met)"
+                    )
+            counters.coordinator_time_s += time.perf_counter() - t0
+            lam, pieces = self._line_search(lam, d, value, slope, t_max, pieces, counters)
+            if np.max(np.abs(lam)) > s.divergence_bound:
+                raise _Infeasible(
+                    f"coupling multipliers exceed {s.divergence_bound:g}: the dual is "
+                    "unbounded, the coupling constraints cannot be met"
+                )
+
+    def _line_search(
+        self,
+        lam: np.ndarray,
+        d: np.ndarray,
+        value: float,
+        slope: float,
+        t_max: float,
+        pieces: dict[str, DualPiece],
+        counters: _Counters,
+    ) -> tuple[np.ndarray, dict[str, DualPiece]]:
+        """Find a step with sufficient increase; re-solve only agents whose region a trial leaves."""
+        s = self.settings
+        lo = min(t_max, 1.0)
+        t = 1.0 if t_max < 1.0 else min(t_max, 1e6)
+        # Inside [0, lo] the model is exact; beyond it every trial is evaluated exactly.
+        for _ in range(60):
+            trial = lam + t * d
+            trial_pieces = self._pieces(trial, counters)
+            trial_value = self.model.value(trial_pieces, trial)
+            if trial_value >= value + s.armijo * t * slope:
+                return trial, trial_pieces
+            trial_slope = float(self.model.gradient(trial_pieces, trial) @ d)
+            lo_slope = slope + lo * self.model.curvature(pieces, d)
+            if lo_slope > trial_slope:
+                t_new = lo + lo_slope * (t - lo) / (lo_slope - trial_slope)
+            else:
+                t_new = 0.5 * (lo + t)
+            width = t - lo
+            t = float(np.clip(t_new, lo + 0.05 * width, t - 0.05 * width))
+            if width <= 1e-12 * max(1.0, t):
+                break
+        # The exact model guarantees increase just inside the first region boundary.
+        t = lo * (1.0 - 1e-9) if lo > 0 else 1e-9
+        trial = lam + t * d
+        return trial, self._pieces(trial, counters)
+
+    # -- public entry -------------------------------------------------------------
+
+    def solve(self, lam0: np.ndarray | None = None) -> SolveResult:
+        """Run the coordination to the exact optimum (or a clear failure status).
+
+        Parameters
+        ----------
+        lam0 : (k,) ndarray, optional
+            Warm start of the coupling multipliers (default zeros).
+
+        Returns
+        -------
+        SolveResult
+        """
+        start = time.perf_counter()
+        counters = _Counters()
+        lam = np.zeros(self.model.k) if lam0 is None else np.asarray(lam0, dtype=float).copy()
+        reports: dict[str, PrimalReport] = {}
+        prox_rounds = 0
+        try:
+            while True:
+                lam, _pieces = self._newton(lam, counters)
+                reports = self.transport.call(
+                    "primal", {name: (lam[self.model.rows[name]],) for name in self.names}
+                )
+                if not any(p.regularized for p in _pieces.values()):
+                    break
+                moves = self.transport.call("recenter", {name: () for name in self.names})
+                x_scale = 1.0 + max(float(np.max(np.abs(r.x), initial=0.0)) for r in reports.values())
+                prox_rounds += 1
+                self.model.clear()
+                if max(moves.values()) <= self.settings.prox_tol * x_scale:
+                    break
+                if prox_rounds >= self.settings.max_prox_rounds:
+                    return self._finish(
+                        "max_iterations", lam, reports, counters, start,
+                        f"proximal rounds did not settle after {prox_rounds} rounds",
+                    )
+        except AgentError as err:
+            status = "infeasible" if err.kind == "infeasible" else "error"
+            return self._finish(status, lam, {}, counters, start, str(err))
+        except _Infeasible as err:
+            return self._finish("infeasible", lam, {}, counters, start, str(err))
+        except _IterationLimit:
+            return self._finish(
+                "max_iterations", lam, {}, counters, start,
+                f"no exact optimum within {self.settings.max_iterations} rounds",
+            )
+        result = self._finish("optimal", lam, reports, counters, start, "")
+        result.info["proximal_rounds"] = prox_rounds
+        return result
+
+    def _finish(
+        self,
+        status: str,
+        lam: np.ndarray,
+        reports: dict[str, PrimalReport],
+        counters: _Counters,
+        start: float,
+        message: str,
+    ) -> SolveResult:
+        info: dict[str, Any] = {
+            "agent_solves": counters.agent_solves,
+            "coordinator_time_s": counters.coordinator_time_s,
+            "agent_wall_s": counters.agent_wall_s,
+            "trace": counters.trace,
+        }
+        result = SolveResult(
+            method="parametric",
+            status=status,
+            lam=lam,
+            iterations=counters.rounds,
+            effective_iterations=counters.effective,
+            message=message,
+            info=info,
+        )
+        if reports:
+            coupling = -self.n.copy()
+            for name, rep in reports.items():
+                coupling[self.model.rows[name]] += rep.coupling
+            objective = sum(rep.objective for rep in reports.values())
+            pieces, _ = self.model.pieces_at(lam)
+            dual = self.model.value(pieces, lam) if len(pieces) == len(self.names) else np.nan
+            result.x = [reports[name].x for name in self.names]
+            result.objective = float(objective)
+            result.coupling_residual = float(np.max(np.abs(coupling), initial=0.0))
+            info["certificate"] = {
+                "coupling_residual": result.coupling_residual,
+                "duality_gap": float(objective - dual),
+                "kkt_residual": max(
+                    max(rep.kkt_residual for rep in reports.values()), result.coupling_residual
+                ),
+            }
+        result.solve_time_s = time.perf_counter() - start
+        return result
+
+
+def solve_parametric(
+    transport: AgentTransport,
+    n: np.ndarray,
+    settings: ParametricSettings | None = None,
+    lam0: np.ndarray | None = None,
+    progress: ProgressCallback | None = None,
+) -> SolveResult:
+    """Solve a coupled problem by parametric coordination over ``transport``.
+
+    Parameters
+    ----------
+    transport : AgentTransport
+        Channel to the agents (in-process, process pool or bus).
+    n : (k,) ndarray
+        Coupling right-hand side.
+    settings : ParametricSettings, optional
+        Coordinator settings.
+    lam0 : ndarray, optional
+        Warm start.
+    progress : callable, optional
+        Per-round progress callback.
+
+    Returns
+    -------
+    SolveResult
+    """
+    return ParametricCoordinator(transport, n, settings, progress).solve(lam0)
