@@ -111,6 +111,7 @@ class LocalAgent:
         self._set_linear_cost()
         self._model = daqp.Model()
         sense = np.where(self._is_eq, _EQ_SENSE, 0).astype(np.int32)
+        self._sense = sense
         bu = np.clip(self._bu, -_DAQP_INF, _DAQP_INF)
         bl = np.clip(self._bl, -_DAQP_INF, _DAQP_INF)
         flag = self._model.setup(self._Hreg, self._f_eff, np.vstack([Aeq, A]), bu, bl, sense)
@@ -142,6 +143,10 @@ class LocalAgent:
         self._model.update(f=self._f_eff + self._M.T @ lam)
         x, _fval, flag, info = self._model.solve()
         self.solves += 1
+        if flag < 0:
+            # A warm start far from the new optimum can stall daqp; a cold start decides.
+            self._model.update(sense=self._sense)
+            x, _fval, flag, info = self._model.solve()
         if flag == -1:
             raise AgentError(self.name, "infeasible", "local constraints are infeasible")
         if flag < 0:

@@ -78,6 +78,10 @@ def independent_active_set(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pick a linearly independent subset of active rows, in priority order.
 
+    In a Householder QR without pivoting ``|R_jj|`` is the norm of the part of
+    column ``j`` orthogonal to the columns before it, so columns with a small
+    ``|R_jj|`` depend on higher-priority ones and are dropped.
+
     Parameters
     ----------
     B : (n, w) ndarray
@@ -85,7 +89,7 @@ def independent_active_set(
     order : (w,) int ndarray
         Stacked-row index of each column of ``B``.
     rank_tol : float
-        Relative threshold on the new orthogonal component of a column.
+        Relative threshold on ``|R_jj| / |B_j|``.
 
     Returns
     -------
@@ -94,26 +98,27 @@ def independent_active_set(
     Qb, Rb : ndarray
         Thin QR factors of the kept columns.
     """
-    n = B.shape[0]
-    basis = np.zeros((n, 0))
-    kept_cols: list[int] = []
-    for j in range(B.shape[1]):
-        col = B[:, j]
-        norm = np.linalg.norm(col)
-        if norm == 0.0:
-            continue
-        # Two passes of Gram-Schmidt keep the orthogonal component accurate.
-        resid = col - basis @ (basis.T @ col)
-        resid -= basis @ (basis.T @ resid)
-        rnorm = np.linalg.norm(resid)
-        if rnorm > rank_tol * norm:
-            basis = np.column_stack([basis, resid / rnorm])
-            kept_cols.append(j)
-    kept = order[kept_cols] if kept_cols else np.zeros(0, dtype=int)
-    if not kept_cols:
-        return kept, np.zeros((n, 0)), np.zeros((0, 0))
-    Qb, Rb = sla.qr(B[:, kept_cols], mode="economic")
-    return kept, Qb, Rb
+    n, w = B.shape
+    if w == 0:
+        return np.zeros(0, dtype=int), np.zeros((n, 0)), np.zeros((0, 0))
+    for _ in range(w):
+        Qb, Rb = sla.qr(B, mode="economic", check_finite=False)
+        diag = np.abs(np.diag(Rb))
+        norms = np.linalg.norm(B[:, : diag.size], axis=0)
+        dependent = diag <= rank_tol * np.maximum(norms, 1e-300)
+        if diag.size < w:
+            # More active rows than variables: the trailing ones are dependent.
+            dependent = np.concatenate([dependent, np.ones(w - diag.size, dtype=bool)])
+        if not np.any(dependent):
+            return order, Qb, Rb
+        # Dropping the first dependent column changes later residuals: drop and refactor.
+        first = int(np.argmax(dependent))
+        keep = np.ones(w, dtype=bool)
+        keep[first] = False
+        B, order, w = B[:, keep], order[keep], w - 1
+        if w == 0:
+            return np.zeros(0, dtype=int), np.zeros((n, 0)), np.zeros((0, 0))
+    return order, Qb, Rb
 
 
 def build_piece(
@@ -167,7 +172,7 @@ def build_piece(
     # Equalities first, then strongest multipliers: dependent rows dropped last-come.
     priority = np.lexsort((-np.abs(mu[candidates]), ~is_eq[candidates]))
     order = candidates[priority]
-    B = sla.solve_triangular(L, C[order].T, lower=True) if order.size else np.zeros((L.shape[0], 0))
+    B = sla.solve_triangular(L, C[order].T, lower=True, check_finite=False) if order.size else np.zeros((L.shape[0], 0))
     active, Qb, Rb = independent_active_set(B, order, rank_tol)
 
     upper_side = mu[active] > 0.0
@@ -178,16 +183,16 @@ def build_piece(
     proj_C = Cw - Qb @ QtC
     proj_F = Fw - Qb @ QtF
     if active.size:
-        Rinv_t_h = sla.solve_triangular(Rb, h, trans="T")
+        Rinv_t_h = sla.solve_triangular(Rb, h, trans="T", check_finite=False)
         shift = Qb @ Rinv_t_h
-        U = -sla.solve_triangular(Rb, QtC)
-        u0 = -sla.solve_triangular(Rb, Rinv_t_h + QtF)
+        U = -sla.solve_triangular(Rb, QtC, check_finite=False)
+        u0 = -sla.solve_triangular(Rb, Rinv_t_h + QtF, check_finite=False)
     else:
         shift = np.zeros_like(Fw)
         U = np.zeros((0, Cw.shape[1]))
         u0 = np.zeros(0)
-    X = -sla.solve_triangular(L, proj_C, lower=True, trans="T")
-    x0 = sla.solve_triangular(L, shift - proj_F, lower=True, trans="T")
+    X = -sla.solve_triangular(L, proj_C, lower=True, trans="T", check_finite=False)
+    x0 = sla.solve_triangular(L, shift - proj_F, lower=True, trans="T", check_finite=False)
 
     Q = -(Cw.T @ Cw - QtC.T @ QtC)
     Q = 0.5 * (Q + Q.T)

@@ -73,7 +73,8 @@ class DualPiece:
         """Whether ``lam`` lies in the region up to a scaled tolerance ``tol``."""
         if self.region_k.size == 0:
             return True
-        scale = 1.0 + np.abs(self.region_H) @ np.abs(lam) + np.abs(self.region_k)
+        # Rows are unit-norm, so |region_H lam| <= |lam|_2 bounds the rounding scale.
+        scale = 1.0 + float(np.sqrt(lam @ lam)) + np.abs(self.region_k)
         return bool(np.all(self.slack(lam) >= -tol * scale))
 
 

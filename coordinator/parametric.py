@@ -49,16 +49,20 @@ class ParametricSettings:
         Centre movement (scaled) below which proximal rounds stop.
     divergence_bound : float
         ``max|lambda|`` beyond which the dual is declared unbounded (primal infeasible).
+    max_trial_ratio : float
+        First line-search trial moves lambda by at most this times
+        ``1 + max|lambda| + last step length`` (a trust region that grows with success).
     """
 
     max_iterations: int = 500
     region_tol: float = 1e-9
     gradient_tol: float = 1e-10
     armijo: float = 1e-4
-    hessian_reg: float = 1e-11
+    hessian_reg: float = 1e-9
     max_prox_rounds: int = 100
     prox_tol: float = 1e-10
     divergence_bound: float = 1e12
+    max_trial_ratio: float = 10.0
 
 
 @dataclass
@@ -68,6 +72,7 @@ class _Counters:
     agent_solves: int = 0
     coordinator_time_s: float = 0.0
     agent_wall_s: float = 0.0
+    newton_steps: int = 0
     trace: list[dict[str, Any]] = field(default_factory=list)
 
 
@@ -112,6 +117,7 @@ class ParametricCoordinator:
         self.n = self.model.n
         self.progress = progress
         self._grad_scale = 1.0 + float(np.max(np.abs(self.n), initial=0.0))
+        self._last_step = 0.0
 
     # -- agent rounds -------------------------------------------------------------
 
@@ -163,8 +169,16 @@ class ParametricCoordinator:
                 return lam, pieces
             neg_hess = self.model.negative_hessian(pieces)
             d = newton_direction(neg_hess, grad, s.hessian_reg)
-            t_max = self.model.max_step(pieces, lam, d)
             slope = float(grad @ d)
+            if not slope > 0.0:
+                # Rounding in a nearly singular system destroyed ascent: fall back to the
+                # gradient, scaled by the largest curvature so the trial stays sensible.
+                d = grad / max(1e-300, _max_diagonal(neg_hess))
+                slope = float(grad @ d)
+            t_max = self.model.max_step(pieces, lam, d)
+            counters.newton_steps += 1
+            if counters.newton_steps > 20 * s.max_iterations:
+                raise _IterationLimit
             if t_max >= 1.0:
                 candidate = lam + d
                 cand_grad = self.model.gradient(pieces, candidate)
@@ -199,12 +213,19 @@ class ParametricCoordinator:
         s = self.settings
         lo = min(t_max, 1.0)
         t = 1.0 if t_max < 1.0 else min(t_max, 1e6)
+        # Regularized null directions can make d enormous: the first trial stays within
+        # a bounded distance so that agents are not asked at absurd prices.
+        reach = s.max_trial_ratio * (1.0 + float(np.max(np.abs(lam), initial=0.0)) + self._last_step)
+        d_norm = float(np.max(np.abs(d), initial=0.0))
+        if t * d_norm > reach:
+            t = max(reach / d_norm, lo * (1.0 + 1e-6))
         # Inside [0, lo] the model is exact; beyond it every trial is evaluated exactly.
         for _ in range(60):
             trial = lam + t * d
             trial_pieces = self._pieces(trial, counters)
             trial_value = self.model.value(trial_pieces, trial)
             if trial_value >= value + s.armijo * t * slope:
+                self._last_step = t * d_norm
                 return trial, trial_pieces
             trial_slope = float(self.model.gradient(trial_pieces, trial) @ d)
             lo_slope = slope + lo * self.model.curvature(pieces, d)
@@ -219,6 +240,7 @@ class ParametricCoordinator:
         # The exact model guarantees increase just inside the first region boundary.
         t = lo * (1.0 - 1e-9) if lo > 0 else 1e-9
         trial = lam + t * d
+        self._last_step = t * d_norm
         return trial, self._pieces(trial, counters)
 
     # -- public entry -------------------------------------------------------------
@@ -316,6 +338,11 @@ class ParametricCoordinator:
             }
         result.solve_time_s = time.perf_counter() - start
         return result
+
+
+def _max_diagonal(matrix: np.ndarray) -> float:
+    diag = matrix.diagonal() if hasattr(matrix, "diagonal") else np.diag(matrix)
+    return max(1.0, float(np.max(diag, initial=0.0)))
 
 
 def solve_parametric(

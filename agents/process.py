@@ -1,0 +1,185 @@
+"""The agent process: ``paracoord agent --deployment D --id A --connect tcp/HOST:PORT``.
+
+One process serves one or several agent ids (``--ids a,b,c``: many agents on
+few cores). Each id declares a liveliness token, answers on its keys and
+keeps its warm starts; its subproblems come from the coordinator, or from a
+problem file (``--problem FILE``: the subproblem named like the id, or the ones
+listed with ``--subproblems``).
+
+Also the small process runtime shared by every paracoord process
+(:class:`ProcessRuntime`): SIGINT/SIGTERM stop it cleanly, and with
+``--parent-pid`` it exits by itself when the launching process is gone (no
+orphans even when the launcher is killed with SIGKILL).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+import threading
+from collections.abc import Callable
+
+__all__ = ["ProcessRuntime", "add_agent_arguments", "add_runtime_arguments", "run_agent"]
+
+log = logging.getLogger("paracoord.agent")
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+class ProcessRuntime:
+    """Signals, parent watchdog and the main wait loop of a paracoord process.
+
+    Parameters
+    ----------
+    parent_pid : int or None
+        Exit when this process is gone (``None``: no watchdog).
+    """
+
+    def __init__(self, parent_pid: int | None = None) -> None:
+        self.stop = threading.Event()
+        self.parent_pid = parent_pid
+        self.reason = ""
+
+    def install(self) -> ProcessRuntime:
+        """Install SIGINT/SIGTERM handlers that set :attr:`stop` (main thread only)."""
+
+        def handler(signum: int, _frame: object) -> None:
+            self.reason = signal.Signals(signum).name
+            self.stop.set()
+
+        signal.signal(signal.SIGTERM, handler)
+        signal.signal(signal.SIGINT, handler)
+        if hasattr(signal, "SIGHUP"):
+            signal.signal(signal.SIGHUP, handler)
+        return self
+
+    def parent_alive(self) -> bool:
+        if self.parent_pid is None:
+            return True
+        if os.getppid() != self.parent_pid:
+            return False
+        try:
+            os.kill(self.parent_pid, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:
+            return True
+        return True
+
+    def wait(self, tick: Callable[[], None] | None = None, period_s: float = 0.25) -> str:
+        """Block until stopped (signal, parent gone, or :attr:`stop` set); the reason."""
+        while not self.stop.wait(period_s):
+            if not self.parent_alive():
+                self.reason = f"parent process {self.parent_pid} is gone"
+                break
+            if tick is not None:
+                tick()
+        return self.reason or "stopped"
+
+
+def add_runtime_arguments(parser: argparse.ArgumentParser) -> None:
+    """Flags every paracoord process takes (logging, parent watchdog)."""
+    parser.add_argument("--log-level", default="WARNING",
+                        choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+                        help="Log level on stderr (default WARNING).")
+    parser.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
+
+
+def setup_logging(level: str) -> None:
+    logging.basicConfig(level=getattr(logging, level, logging.WARNING), stream=sys.stderr,
+                        format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
+
+
+def add_agent_arguments(parser: argparse.ArgumentParser) -> None:
+    """Flags of ``paracoord agent``."""
+    from protocol.bus.zenoh_bus import add_zenoh_arguments
+
+    parser.add_argument("--deployment", "-d", default="default",
+                        help="Deployment name (default 'default').")
+    who = parser.add_mutually_exclusive_group(required=True)
+    who.add_argument("--id", dest="agent_id", help="Agent id served by this process.")
+    who.add_argument("--ids", help="Comma-separated agent ids served by this process.")
+    parser.add_argument("--problem", metavar="FILE", default=None,
+                        help="Read subproblems from a paracoord-qp file (.json or .msgpack): "
+                        "each id serves the subproblem of the same name, or those of "
+                        "--subproblems.")
+    parser.add_argument("--subproblems", default=None,
+                        help="With --problem and one id: comma-separated subproblem names.")
+    parser.add_argument("--heartbeat", type=float, default=1.0, metavar="SECONDS",
+                        help="Heartbeat period (default 1 s; 0 disables).")
+    add_zenoh_arguments(parser)
+    add_runtime_arguments(parser)
+
+
+def _ids(args: argparse.Namespace) -> list[str]:
+    raw = [args.agent_id] if args.agent_id else (args.ids or "").split(",")
+    ids = [i.strip() for i in raw if i.strip()]
+    if not ids:
+        raise ValueError("no agent id given")
+    return ids
+
+
+def run_agent(args: argparse.Namespace) -> int:
+    """Entry of ``paracoord agent`` (returns the exit code)."""
+    from agents.server import AgentServer
+    from protocol import keys
+    from protocol.bus.base import BusError
+    from protocol.bus.zenoh_bus import ZenohBus, zenoh_options_from_args
+
+    setup_logging(args.log_level)
+    runtime = ProcessRuntime(args.parent_pid).install()
+    try:
+        ids = _ids(args)
+        for i in ids:
+            keys.check_name(i, "agent id")
+        keys.check_name(args.deployment, "deployment")
+        preload = _preload(args, ids) if args.problem else {}
+    except (ValueError, OSError) as exc:
+        print(f"paracoord agent: error: {exc}", file=sys.stderr)
+        return 2
+    options = zenoh_options_from_args(args, default_connect=[DEFAULT_ENDPOINT])
+    try:
+        with ZenohBus(options) as bus:
+            server = AgentServer(bus, args.deployment, ids=ids,
+                                 heartbeat_period_s=args.heartbeat or None)
+            try:
+                for agent_id, subs in preload.items():
+                    server.preload(agent_id, subs)
+                print(f"paracoord agent: serving {','.join(ids)} in deployment "
+                      f"{args.deployment!r} via {options.describe()}", flush=True)
+                reason = runtime.wait()
+                log.info("agent process stopping: %s", reason)
+            finally:
+                server.close()
+    except BusError as exc:
+        print(f"paracoord agent: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _preload(args: argparse.Namespace, ids: list[str]) -> dict:
+    from protocol.qpformat import load_problem
+    from protocol.validation import ProblemError
+
+    try:
+        problem = load_problem(args.problem)
+    except ProblemError as exc:
+        raise ValueError(f"cannot read {args.problem}: {exc}") from exc
+    by_name = {s.name: s for s in problem.subproblems}
+    if args.subproblems:
+        if len(ids) != 1:
+            raise ValueError("--subproblems needs exactly one --id")
+        names = {ids[0]: [n.strip() for n in args.subproblems.split(",") if n.strip()]}
+    else:
+        names = {i: [i] for i in ids}
+    out = {}
+    for agent_id, wanted in names.items():
+        missing = [n for n in wanted if n not in by_name]
+        if missing:
+            raise ValueError(f"{args.problem} has no subproblem {missing[0]!r} "
+                             f"(it has {sorted(by_name)})")
+        out[agent_id] = [by_name[n] for n in wanted]
+    return out

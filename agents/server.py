@@ -1,0 +1,336 @@
+"""Serving local agents on a bus: one or several agent ids per process.
+
+An *agent id* is one bus endpoint (keys in :mod:`protocol.keys`): it declares a
+liveliness token, publishes a heartbeat, and answers ``info``, ``assign``,
+``update`` and ``solve`` requests. It may hold several subproblems, each a
+:class:`~agents.local_agent.LocalAgent` that keeps its factorization and
+daqp warm start between requests. Requests on one id are handled one at a
+time, in arrival order; several ids in one process run on separate threads.
+
+Idempotency: ``assign``, ``update`` and ``solve`` requests carry a request id;
+a repeated id is answered from a cache of recent replies (and a repeat that
+arrives while the first is being solved waits for it), so a coordinator may
+retry after a lost reply without the agent solving or changing state twice.
+
+No numerics here: the server decodes a request, calls the agent, encodes the reply.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agents.errors import AgentError
+from agents.local_agent import AgentSettings, LocalAgent
+from protocol import keys
+from protocol.bus.base import Bus, Declaration, PeriodicPublisher, ReplyCache
+from protocol.codec import CodecLimits, ProtocolError
+from protocol.convert import (
+    apply_update,
+    piece_to_msg,
+    point_to_msg,
+    primal_to_msg,
+    settings_from_dict,
+    subproblem_digest,
+    subproblem_from_msg,
+    subproblem_summary,
+)
+from protocol.messages import (
+    AgentInfo,
+    AgentInfoRequest,
+    AssignReply,
+    AssignRequest,
+    ErrorReply,
+    Heartbeat,
+    Message,
+    PieceReply,
+    PointReply,
+    PrimalReply,
+    RecenterReply,
+    SolveRequest,
+    SubproblemSummary,
+    UpdateRequest,
+    decode_message,
+    encode_message,
+)
+from protocol.problem import Subproblem
+
+__all__ = ["AgentServer", "AgentSlot"]
+
+log = logging.getLogger("paracoord.agent")
+
+
+@dataclass
+class _Held:
+    sub: Subproblem
+    digest: str
+    agent: LocalAgent
+    summary: SubproblemSummary
+
+
+@dataclass
+class AgentSlot:
+    """State of one agent id: its subproblems, their agents and the reply cache."""
+
+    agent_id: str
+    problem_id: str | None = None
+    settings: AgentSettings = field(default_factory=AgentSettings)
+    held: dict[str, _Held] = field(default_factory=dict)
+    cache: ReplyCache = field(default_factory=lambda: ReplyCache(256))
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    solves: int = 0
+
+    def summaries(self) -> list[SubproblemSummary]:
+        return [h.summary for h in self.held.values()]
+
+
+def _hold(sub: Subproblem, settings: AgentSettings, digest: str | None = None) -> _Held:
+    digest = digest or subproblem_digest(sub)
+    return _Held(sub=sub, digest=digest, agent=LocalAgent(sub, settings),
+                 summary=subproblem_summary(sub, digest))
+
+
+class AgentServer:
+    """Serve agent ids on a bus.
+
+    Parameters
+    ----------
+    bus : Bus
+        The bus (not closed by the server).
+    deployment : str
+        Deployment name (first chunk of every key).
+    ids : sequence of str
+        Agent ids that wait for an assignment from a coordinator.
+    agents : sequence of LocalAgent
+        Ready agents, each served on an id equal to its subproblem name, under
+        ``problem_id``.
+    problem_id : str
+        Problem id of the ready ``agents`` (and of :meth:`preload`).
+    heartbeat_period_s : float or None
+        Heartbeat period (``None``: no heartbeat).
+    limits : CodecLimits, optional
+        Decode limits of incoming requests.
+    """
+
+    def __init__(
+        self,
+        bus: Bus,
+        deployment: str,
+        ids: Sequence[str] = (),
+        agents: Sequence[LocalAgent] = (),
+        problem_id: str = "preloaded",
+        heartbeat_period_s: float | None = 1.0,
+        limits: CodecLimits | None = None,
+    ) -> None:
+        self.bus = bus
+        self.deployment = keys.check_name(deployment, "deployment")
+        self.limits = limits
+        self.heartbeat_period_s = heartbeat_period_s
+        self.slots: dict[str, AgentSlot] = {}
+        self._decls: list[Declaration | PeriodicPublisher] = []
+        self._started = time.monotonic()
+        self._host = socket.gethostname()
+        for agent_id in ids:
+            self._add_slot(agent_id)
+        for agent in agents:
+            slot = self._add_slot(agent.name)
+            slot.problem_id = problem_id
+            slot.settings = agent.settings
+            digest = subproblem_digest(agent.subproblem)
+            slot.held[agent.name] = _Held(agent.subproblem, digest, agent,
+                                          subproblem_summary(agent.subproblem, digest))
+        try:
+            for slot in self.slots.values():
+                self._serve(slot)
+        except Exception:
+            self.close()
+            raise
+
+    # -- setup -----------------------------------------------------------------------------
+
+    def _add_slot(self, agent_id: str) -> AgentSlot:
+        keys.check_name(agent_id, "agent id")
+        if agent_id in self.slots:
+            raise ValueError(f"agent id {agent_id!r} given twice")
+        slot = AgentSlot(agent_id)
+        self.slots[agent_id] = slot
+        return slot
+
+    def preload(self, agent_id: str, subproblems: Sequence[Subproblem],
+                settings: AgentSettings | None = None, problem_id: str = "preloaded") -> None:
+        """Give an id its subproblems before any coordinator asks (e.g. read from a file)."""
+        slot = self.slots[agent_id]
+        with slot.lock:
+            slot.settings = settings or slot.settings
+            slot.held = {s.name: _hold(s, slot.settings) for s in subproblems}
+            slot.problem_id = problem_id
+            slot.cache.clear()
+
+    def _serve(self, slot: AgentSlot) -> None:
+        d, a = self.deployment, slot.agent_id
+        self._decls.append(self.bus.serve(keys.agent_info(d, a), lambda p: self._info(slot, p)))
+        self._decls.append(self.bus.serve(keys.agent_assign(d, a),
+                                          lambda p: self._idempotent(slot, p, self._assign)))
+        self._decls.append(self.bus.serve(keys.agent_update(d, a),
+                                          lambda p: self._idempotent(slot, p, self._update)))
+        self._decls.append(self.bus.serve(keys.agent_solve(d, a),
+                                          lambda p: self._idempotent(slot, p, self._solve)))
+        if self.heartbeat_period_s:
+            self._decls.append(PeriodicPublisher(self.bus, keys.agent_status(d, a),
+                                                 self.heartbeat_period_s,
+                                                 self._heartbeat_producer(slot)))
+        # The token goes last: whoever sees it can use every key above.
+        self._decls.append(self.bus.declare_alive(keys.alive_agent(d, a)))
+
+    def _heartbeat_producer(self, slot: AgentSlot):
+        seq = iter(range(1 << 62))
+
+        def produce() -> bytes:
+            return encode_message(Heartbeat(
+                role="agent", id=slot.agent_id, seq=next(seq), time=time.time(),
+                uptime_s=time.monotonic() - self._started, pid=os.getpid(), host=self._host,
+                problem_id=slot.problem_id, subproblems=list(slot.held), solves=slot.solves,
+            ))
+
+        return produce
+
+    # -- request handling ----------------------------------------------------------------
+
+    def _error(self, request_id: str | None, agent: str | None, kind: str, detail: str) -> bytes:
+        return encode_message(ErrorReply(request_id=request_id, agent=agent, kind=kind,
+                                         detail=detail))
+
+    def _idempotent(self, slot: AgentSlot, payload: bytes, handle) -> bytes:
+        try:
+            msg = decode_message(payload, (AssignRequest, UpdateRequest, SolveRequest),
+                                 self.limits)
+        except ProtocolError as exc:
+            return self._error(None, slot.agent_id, "protocol", str(exc))
+        request_id = getattr(msg, "request_id", None)
+        if not request_id:
+            return self._error(None, slot.agent_id, "protocol", "request without request_id")
+        return slot.cache.run(request_id, lambda: self._guarded(slot, msg, handle))
+
+    def _guarded(self, slot: AgentSlot, msg: Message, handle) -> bytes:
+        request_id = getattr(msg, "request_id", None)
+        try:
+            with slot.lock:
+                return encode_message(handle(slot, msg))
+        except AgentError as err:
+            return self._error(request_id, err.agent, err.kind, err.detail)
+        except ProtocolError as err:
+            return self._error(request_id, slot.agent_id, "protocol", str(err))
+        except Exception as err:  # never let a handler crash the process
+            log.exception("agent %s failed on %s", slot.agent_id, msg.type)
+            return self._error(request_id, slot.agent_id, "internal",
+                               f"{type(err).__name__}: {err}")
+
+    def _info(self, slot: AgentSlot, payload: bytes) -> bytes:
+        try:
+            decode_message(payload, AgentInfoRequest, self.limits)
+        except ProtocolError as exc:
+            return self._error(None, slot.agent_id, "protocol", str(exc))
+        with slot.lock:
+            return encode_message(AgentInfo(
+                agent_id=slot.agent_id, pid=os.getpid(), host=self._host,
+                problem_id=slot.problem_id, subproblems=slot.summaries(), solves=slot.solves,
+            ))
+
+    def _assign(self, slot: AgentSlot, msg: AssignRequest) -> AssignReply:
+        settings = settings_from_dict(AgentSettings, msg.settings)
+        new: dict[str, _Held] = {}
+        for name in msg.keep:
+            held = slot.held.get(name)
+            if held is None or held.agent.settings != settings:
+                raise ProtocolError(f"cannot keep subproblem {name!r}: this agent does not hold "
+                                    "it with these settings; send it", "keep")
+            new[name] = held
+        for sub_msg in msg.subproblems:
+            digest = subproblem_digest(sub_msg)
+            held = slot.held.get(sub_msg.name)
+            if held is not None and held.digest == digest and held.agent.settings == settings:
+                new[sub_msg.name] = held  # same content: keep factorization and warm start
+            else:
+                new[sub_msg.name] = _hold(subproblem_from_msg(sub_msg), settings, digest)
+        slot.held = new
+        slot.settings = settings
+        slot.problem_id = msg.problem_id
+        log.info("agent %s: assigned %s (problem %s)", slot.agent_id, sorted(new), msg.problem_id)
+        return AssignReply(request_id=msg.request_id, agent_id=slot.agent_id,
+                           problem_id=msg.problem_id, subproblems=slot.summaries())
+
+    def _update(self, slot: AgentSlot, msg: UpdateRequest) -> AssignReply:
+        if slot.problem_id != msg.problem_id:
+            raise AgentError(slot.agent_id, "not_assigned",
+                             f"holds problem {slot.problem_id!r}, update is for {msg.problem_id!r}")
+        changed: dict[str, _Held] = {}
+        for upd in msg.updates:
+            held = slot.held.get(upd.name)
+            if held is None:
+                raise AgentError(slot.agent_id, "not_assigned",
+                                 f"does not hold subproblem {upd.name!r}")
+            sub = apply_update(held.sub, upd)
+            changed[upd.name] = self._rebuilt(held, sub, slot.settings)
+        slot.held.update(changed)
+        slot.problem_id = msg.new_problem_id
+        return AssignReply(request_id=msg.request_id, agent_id=slot.agent_id,
+                           problem_id=slot.problem_id, subproblems=slot.summaries())
+
+    @staticmethod
+    def _rebuilt(held: _Held, sub: Subproblem, settings: AgentSettings) -> _Held:
+        # LocalAgent has no in-place vector update yet: rebuild it (refactorizes H).
+        del held
+        return _hold(sub, settings)
+
+    def _solve(self, slot: AgentSlot, msg: SolveRequest) -> Message:
+        if slot.problem_id != msg.problem_id:
+            raise AgentError(slot.agent_id, "not_assigned",
+                             f"holds problem {slot.problem_id!r}, request is for "
+                             f"{msg.problem_id!r}")
+        held = slot.held.get(msg.subproblem)
+        if held is None:
+            raise AgentError(slot.agent_id, "not_assigned",
+                             f"does not hold subproblem {msg.subproblem!r}")
+        agent = held.agent
+        slot.solves += 1
+        rid = msg.request_id
+        method = msg.method
+        if method in ("piece", "point", "primal"):
+            if msg.lam is None:
+                raise ProtocolError(f"{method} request without lam", "lam")
+            lam = np.asarray(msg.lam, dtype=float)
+            if method == "piece":
+                return PieceReply(request_id=rid, piece=piece_to_msg(agent.piece(lam)))
+            if method == "point":
+                return PointReply(request_id=rid, point=point_to_msg(agent.point(lam)))
+            return PrimalReply(request_id=rid, report=primal_to_msg(agent.primal(lam)))
+        if method == "augmented":
+            if msg.target is None or msg.rho is None:
+                raise ProtocolError("augmented request needs target and rho", "target")
+            point = agent.augmented(np.asarray(msg.target, dtype=float), float(msg.rho))
+            return PointReply(request_id=rid, point=point_to_msg(point))
+        return RecenterReply(request_id=rid, step=float(agent.recenter()))
+
+    # -- lifetime ------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Withdraw the liveliness tokens first, then stop serving (idempotent)."""
+        decls, self._decls = self._decls, []
+        for decl in reversed(decls):
+            try:
+                decl.close()
+            except Exception as exc:
+                log.debug("close failed: %s", exc)
+
+    def __enter__(self) -> AgentServer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

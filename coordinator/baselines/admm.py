@@ -1,0 +1,146 @@
+"""ADMM consensus on the coupling constraint (a classic decomposition baseline).
+
+With copies ``z_i = M_i x_i`` of each agent's coupling contribution the problem
+becomes ``min sum_i J_i(x_i)  s.t.  M_i x_i = z_i,  sum_i E_i' z_i = n`` and
+scaled-form ADMM iterates
+
+    x_i <- argmin J_i(x_i) + rho/2 |M_i x_i - z_i + u_i|^2      (agents, in parallel)
+    z   <- projection of (M_i x_i + u_i) onto sum_i E_i' z_i = n (row-wise averaging)
+    u_i <- u_i + M_i x_i - z_i
+
+The coupling multipliers are ``lam = rho u``. ``rho`` is adapted by residual
+balancing (Boyd et al. 2011, sec. 3.4.1) every few rounds.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents.errors import AgentError
+from coordinator.result import SolveResult
+from coordinator.transport import AgentTransport
+
+
+@dataclass(frozen=True)
+class AdmmSettings:
+    """Settings of ADMM coordination.
+
+    Attributes
+    ----------
+    tol : float
+        Stop when coupling, primal and dual residuals are below ``tol * (1 + max|n|)``.
+    max_iterations : int
+        Maximum rounds.
+    rho : float
+        Initial penalty.
+    adapt_every : int
+        Rounds between penalty updates (0 disables).
+    """
+
+    tol: float = 1e-6
+    max_iterations: int = 5000
+    rho: float = 1.0
+    adapt_every: int = 10
+
+
+def solve_admm(
+    transport: AgentTransport,
+    n: np.ndarray,
+    settings: AdmmSettings | None = None,
+) -> SolveResult:
+    """Solve by ADMM consensus, one all-agent round per iteration.
+
+    Parameters
+    ----------
+    transport : AgentTransport
+        Channel to the agents.
+    n : (k,) ndarray
+        Coupling right-hand side.
+    settings : AdmmSettings, optional
+        Penalty and stopping rule.
+
+    Returns
+    -------
+    SolveResult
+    """
+    s = settings or AdmmSettings()
+    n = np.asarray(n, dtype=float)
+    names = transport.names
+    rows = transport.rows
+    counts = np.zeros(n.shape[0])
+    for name in names:
+        counts[rows[name]] += 1
+    counts = np.maximum(counts, 1)
+    tol_abs = s.tol * (1.0 + float(np.max(np.abs(n), initial=0.0)))
+    rho = s.rho
+    z = {name: np.zeros(rows[name].size) for name in names}
+    u = {name: np.zeros(rows[name].size) for name in names}
+    start = time.perf_counter()
+    xs: dict[str, np.ndarray] = {}
+    objective = np.nan
+    coupling = np.inf
+    rounds = 0
+    try:
+        for rounds in range(1, s.max_iterations + 1):
+            points = transport.call("augmented", {nm: (z[nm] - u[nm], rho) for nm in names})
+            total = -n.copy()
+            v = {}
+            for nm, p in points.items():
+                xs[nm] = p.x
+                v[nm] = p.gradient + u[nm]
+                total[rows[nm]] += p.gradient
+            coupling = float(np.max(np.abs(total), initial=0.0))
+            objective = float(sum(p.value for p in points.values()))
+            v_total = -n.copy()
+            for nm in names:
+                v_total[rows[nm]] += v[nm]
+            correction = v_total / counts
+            primal_res = 0.0
+            dual_res = 0.0
+            for nm in names:
+                z_new = v[nm] - correction[rows[nm]]
+                dual_res = max(dual_res, rho * float(np.max(np.abs(z_new - z[nm]), initial=0.0)))
+                z[nm] = z_new
+                r = points[nm].gradient - z_new
+                primal_res = max(primal_res, float(np.max(np.abs(r), initial=0.0)))
+                u[nm] = u[nm] + r
+            if coupling <= tol_abs and primal_res <= tol_abs and dual_res <= tol_abs:
+                break
+            if s.adapt_every and rounds % s.adapt_every == 0:
+                factor = 1.0
+                if primal_res > 10 * dual_res:
+                    factor = 2.0
+                elif dual_res > 10 * primal_res:
+                    factor = 0.5
+                if factor != 1.0:
+                    rho *= factor
+                    for nm in names:
+                        u[nm] = u[nm] / factor
+        else:
+            rounds = s.max_iterations
+    except AgentError as err:
+        status = "infeasible" if err.kind == "infeasible" else "error"
+        return SolveResult(
+            method="admm", status=status, message=str(err), iterations=rounds,
+            effective_iterations=float(rounds), solve_time_s=time.perf_counter() - start,
+        )
+    lam = np.zeros(n.shape[0])
+    for nm in names:
+        lam[rows[nm]] = rho * u[nm]
+    converged = coupling <= tol_abs
+    return SolveResult(
+        method="admm",
+        status="optimal" if converged else "max_iterations",
+        objective=objective,
+        x=[xs[nm] for nm in names],
+        lam=lam,
+        iterations=rounds,
+        effective_iterations=float(rounds),
+        solve_time_s=time.perf_counter() - start,
+        coupling_residual=coupling,
+        message="" if converged else f"ADMM stopped after {rounds} rounds",
+        info={"rho": rho},
+    )

@@ -1,0 +1,160 @@
+"""Dual decomposition with L-BFGS coordination (the report's state-of-the-art baseline).
+
+Every evaluation of the dual is one coordination round in which all agents
+solve their local QP at the current prices and return value and gradient
+(:meth:`agents.local_agent.LocalAgent.point`). The coordinator maximizes the
+concave dual with scipy's L-BFGS-B (unconstrained), stopping when the
+coupling residual is below ``tol`` or when a caller-given primal criterion
+holds (the report stops water-network runs at a maximum flow error of
+0.01 m3/h against the centralized solution).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.optimize as so
+
+from agents.errors import AgentError
+from agents.piece import DualPoint
+from coordinator.result import SolveResult
+from coordinator.transport import AgentTransport
+
+PrimalStop = Callable[[list[np.ndarray]], bool]
+
+
+@dataclass(frozen=True)
+class LbfgsSettings:
+    """Settings of L-BFGS coordination.
+
+    Attributes
+    ----------
+    tol : float
+        Stop when ``max |sum_i M_i x_i - n| <= tol * (1 + max|n|)``.
+    max_iterations : int
+        Maximum coordination rounds (dual evaluations).
+    memory : int
+        L-BFGS memory.
+    """
+
+    tol: float = 1e-6
+    max_iterations: int = 5000
+    memory: int = 20
+
+
+class _Stop(Exception):
+    pass
+
+
+def solve_lbfgs(
+    transport: AgentTransport,
+    n: np.ndarray,
+    settings: LbfgsSettings | None = None,
+    lam0: np.ndarray | None = None,
+    primal_stop: PrimalStop | None = None,
+) -> SolveResult:
+    """Maximize the dual with L-BFGS, one all-agent round per evaluation.
+
+    Parameters
+    ----------
+    transport : AgentTransport
+        Channel to the agents.
+    n : (k,) ndarray
+        Coupling right-hand side.
+    settings : LbfgsSettings, optional
+        Stopping rule and memory.
+    lam0 : ndarray, optional
+        Warm start.
+    primal_stop : callable, optional
+        Extra stopping rule on the per-subproblem primal points.
+
+    Returns
+    -------
+    SolveResult
+        ``x`` are the local minimizers at the last prices (feasible locally,
+        coupling satisfied only up to ``coupling_residual``).
+    """
+    s = settings or LbfgsSettings()
+    n = np.asarray(n, dtype=float)
+    names = transport.names
+    rows = transport.rows
+    tol_abs = s.tol * (1.0 + float(np.max(np.abs(n), initial=0.0)))
+    state: dict = {"rounds": 0, "points": None, "lam": np.zeros_like(n), "residual": np.inf}
+    start = time.perf_counter()
+
+    def negative_dual(lam: np.ndarray) -> tuple[float, np.ndarray]:
+        if state["rounds"] >= s.max_iterations:
+            raise _Stop
+        points: dict[str, DualPoint] = transport.call(
+            "point", {name: (lam[rows[name]],) for name in names}
+        )
+        state["rounds"] += 1
+        value = -float(lam @ n)
+        grad = -n.copy()
+        for name, p in points.items():
+            value += p.value
+            grad[rows[name]] += p.gradient
+        residual = float(np.max(np.abs(grad), initial=0.0))
+        if residual < state["residual"] or primal_stop is not None:
+            state.update(points=points, lam=lam.copy(), residual=residual)
+        xs = [points[name].x for name in names]
+        if residual <= tol_abs or (primal_stop is not None and primal_stop(xs)):
+            state.update(points=points, lam=lam.copy(), residual=residual, converged=True)
+            raise _Stop
+        return -value, -grad
+
+    x0 = np.zeros_like(n) if lam0 is None else np.asarray(lam0, dtype=float)
+    message = ""
+    try:
+        res = so.minimize(
+            negative_dual,
+            x0,
+            jac=True,
+            method="L-BFGS-B",
+            options={
+                "maxcor": s.memory,
+                "gtol": 0.0,
+                "ftol": 0.0,
+                "maxiter": s.max_iterations,
+                "maxfun": s.max_iterations,
+            },
+        )
+        message = f"L-BFGS-B stopped: {res.message}"
+    except _Stop:
+        pass
+    except AgentError as err:
+        status = "infeasible" if err.kind == "infeasible" else "error"
+        return SolveResult(
+            method="lbfgs", status=status, message=str(err), iterations=state["rounds"],
+            effective_iterations=float(state["rounds"]), solve_time_s=time.perf_counter() - start,
+        )
+    points = state["points"]
+    converged = state.get("converged", False)
+    xs = [points[name].x for name in names] if points else []
+    objective = None
+    if points:
+        lam_best = state["lam"]
+        objective = float(
+            sum(_local_objective(lam_best[rows[name]], p) for name, p in points.items())
+        )
+    return SolveResult(
+        method="lbfgs",
+        status="optimal" if converged else "max_iterations",
+        objective=objective,
+        x=xs,
+        lam=state["lam"],
+        iterations=state["rounds"],
+        effective_iterations=float(state["rounds"]),
+        solve_time_s=time.perf_counter() - start,
+        coupling_residual=state["residual"],
+        message="" if converged else (message or "iteration limit reached"),
+    )
+
+
+def _local_objective(lam: np.ndarray, point: DualPoint) -> float:
+    # J_i(x) = g_i(lam) - lam' M_i x, recovered from what the agent sent (exact unless the
+    # agent regularized a singular Hessian, where it includes the small proximal term).
+    return float(point.value - lam @ point.gradient)

@@ -1,0 +1,323 @@
+"""``paracoord bench bus``: what the bus costs.
+
+Measured, all on loopback through one router process:
+
+latency
+    Round trip of a solve request (``t`` lambda components) answered by an
+    echo agent process with a realistic piece reply (``t x t`` Hessian and a
+    dense ``r x t`` critical region), one request at a time: p50, p99, mean.
+throughput
+    The same requests with a window of several in flight, through one
+    coordinator session: pieces/s and MB/s (request plus reply bytes).
+end to end
+    One problem solved by parametric coordination twice: in-process
+    (:class:`~coordinator.transport.InProcessTransport`) and over the bus with
+    the agents as separate processes (this process acts as the coordinator).
+    Reported: Newton iterations/s of the distributed solve and
+    ``distributed_over_inprocess`` = distributed wall time / in-process wall
+    time (solves only; agent set-up excluded on both sides), and whether both
+    gave the same multipliers.
+
+Everything is bounded in count (``--requests``) and in time (``--max-seconds``
+per measurement loop).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["add_bench_arguments", "run_bench", "run_bench_cli"]
+
+ECHO_ID = "echo"
+
+
+def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
+    """Flags of ``paracoord bench bus``."""
+    parser.add_argument("--json", action="store_true", help="Print one JSON object.")
+    parser.add_argument("--requests", type=int, default=300,
+                        help="Requests per latency / throughput loop (default 300).")
+    parser.add_argument("--window", type=int, default=8,
+                        help="Requests in flight in the throughput loop (default 8).")
+    parser.add_argument("--lambda-size", type=int, default=64, metavar="T",
+                        help="Lambda components of the echo piece (default 64).")
+    parser.add_argument("--region-rows", type=int, default=300, metavar="R",
+                        help="Critical-region rows of the echo piece (default 300).")
+    parser.add_argument("--subsystems", type=int, default=8,
+                        help="Subproblems of the end-to-end problem (default 8).")
+    parser.add_argument("--size", type=int, default=100,
+                        help="Variables per subproblem (default 100).")
+    parser.add_argument("--coupling", type=int, default=60,
+                        help="Coupling rows (default 60).")
+    parser.add_argument("--seed", type=int, default=0, help="Seed (default 0).")
+    parser.add_argument("--agents", type=int, default=None,
+                        help="Agent processes of the end-to-end solve (default: one per "
+                        "subproblem).")
+    parser.add_argument("--max-seconds", type=float, default=30.0,
+                        help="Time bound of each measurement loop (default 30 s).")
+    parser.add_argument("--skip-solve", action="store_true",
+                        help="Only latency and throughput.")
+
+
+def _echo_piece(t: int, r: int, seed: int = 0) -> Any:
+    from protocol.messages import PieceMsg
+
+    rng = np.random.default_rng(seed)
+    G = rng.normal(size=(t, t))
+    H = rng.normal(size=(r, t))
+    H /= np.linalg.norm(H, axis=1, keepdims=True)
+    return PieceMsg(agent=ECHO_ID, rows=np.arange(t, dtype=np.int64), Q=-(G @ G.T), q=rng.normal(
+        size=t), c=0.0, region_H=H, region_k=rng.uniform(0.1, 1.0, r), lam=np.zeros(t),
+        active_set=np.arange(min(t, 10), dtype=np.int64), regularized=False)
+
+
+def serve_echo(endpoint: str, deployment: str, t: int, r: int, parent_pid: int | None) -> int:
+    """Echo agent: answers every solve request with the same realistic piece (decode + encode)."""
+    from agents.process import ProcessRuntime
+    from protocol import keys
+    from protocol.bus.zenoh_bus import ZenohBus, ZenohOptions
+    from protocol.messages import PieceReply, SolveRequest, decode_message, encode_message
+
+    runtime = ProcessRuntime(parent_pid).install()
+    piece = _echo_piece(t, r)
+
+    def handle(payload: bytes) -> bytes:
+        req = decode_message(payload, SolveRequest)
+        return encode_message(PieceReply(request_id=req.request_id, piece=piece))
+
+    with ZenohBus(ZenohOptions(mode="client", connect=[endpoint])) as bus:
+        bus.serve(keys.agent_solve(deployment, ECHO_ID), handle)
+        bus.declare_alive(keys.alive_agent(deployment, ECHO_ID))
+        print("echo ready", flush=True)
+        runtime.wait()
+    return 0
+
+
+def _percentile_ms(values: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values), q) * 1e3) if values else float("nan")
+
+
+def run_bench(
+    requests: int = 300,
+    window: int = 8,
+    lambda_size: int = 64,
+    region_rows: int = 300,
+    subsystems: int = 8,
+    size: int = 100,
+    coupling: int = 60,
+    seed: int = 0,
+    agents: int | None = None,
+    max_seconds: float = 30.0,
+    skip_solve: bool = False,
+    status: Any = None,
+) -> dict[str, Any]:
+    """Run the benchmark; returns the JSON-ready result."""
+    from coordinator.launcher import LaunchError, ProcessGroup
+    from coordinator.router import free_port, wait_for_port
+    from protocol import keys
+    from protocol.bus.zenoh_bus import ZenohBus, ZenohOptions
+    from protocol.messages import SolveRequest, encode_message
+
+    status = status or sys.stderr
+    deployment = f"bench-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    parent = str(os.getpid())
+    py = [sys.executable, "-m"]
+    out: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="paracoord-bench-") as logs:
+        group = ProcessGroup(Path(logs))
+        try:
+            group.start("router", [*py, "coordinator.service_cli", "router", "--listen",
+                                   endpoint, "--parent-pid", parent])
+            if not wait_for_port(endpoint, 30.0):
+                group.check()
+                raise LaunchError("router did not start")
+            group.start("echo", [*py, "coordinator.bench_bus", "--serve-echo", endpoint,
+                                 deployment, str(lambda_size), str(region_rows), parent])
+            with ZenohBus(ZenohOptions(mode="client", connect=[endpoint])) as bus:
+                _wait_alive(bus, deployment, [ECHO_ID], group)
+                key = keys.agent_solve(deployment, ECHO_ID)
+
+                def payload(i: int) -> bytes:
+                    return encode_message(SolveRequest(
+                        request_id=f"bench-{i}", problem_id="bench", subproblem=ECHO_ID,
+                        method="piece", lam=np.full(lambda_size, 0.5)))
+
+                for i in range(20):  # warm-up
+                    bus.request(key, payload(-1 - i), 10.0)
+                print(f"bench: latency over {requests} sequential requests", file=status,
+                      flush=True)
+                lat: list[float] = []
+                reply_bytes = 0
+                t_end = time.perf_counter() + max_seconds
+                for i in range(requests):
+                    data = payload(i)
+                    t0 = time.perf_counter()
+                    reply = bus.request(key, data, 10.0)
+                    lat.append(time.perf_counter() - t0)
+                    reply_bytes = len(reply)
+                    if time.perf_counter() > t_end:
+                        break
+                req_bytes = len(payload(0))
+                print(f"bench: throughput, {window} in flight", file=status, flush=True)
+                done = 0
+                moved = 0
+                t0 = time.perf_counter()
+                t_end = t0 + max_seconds
+                inflight: list[Any] = []
+                i = 0
+                while done < requests and time.perf_counter() < t_end:
+                    while len(inflight) < window and i < requests:
+                        data = payload(10_000 + i)
+                        inflight.append((bus.request_async(key, data, 10.0), len(data)))
+                        i += 1
+                    pending, nbytes = inflight.pop(0)
+                    moved += len(pending.result()) + nbytes
+                    done += 1
+                for pending, nbytes in inflight:
+                    moved += len(pending.result()) + nbytes
+                    done += 1
+                elapsed = time.perf_counter() - t0
+                out.update({
+                    "latency_p50_ms": _percentile_ms(lat, 50),
+                    "latency_p99_ms": _percentile_ms(lat, 99),
+                    "latency_mean_ms": float(np.mean(lat) * 1e3),
+                    "latency_requests": len(lat),
+                    "piece": {"lambda_components": lambda_size, "region_rows": region_rows,
+                              "reply_bytes": reply_bytes, "request_bytes": req_bytes},
+                    "pieces_per_s": done / elapsed,
+                    "mb_per_s": moved / elapsed / 1e6,
+                    "throughput_requests": done,
+                    "throughput_window": window,
+                })
+                if not skip_solve:
+                    out.update(_end_to_end(bus, deployment, endpoint, group, subsystems, size,
+                                           coupling, seed, agents, parent, status))
+        finally:
+            group.stop()
+    out["machine"] = {"cpus": os.cpu_count(), "python": platform.python_version(),
+                      "platform": platform.platform(), "zenoh": _zenoh_version()}
+    return out
+
+
+def _zenoh_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("eclipse-zenoh")
+    except Exception:
+        return "unknown"
+
+
+def _wait_alive(bus: Any, deployment: str, ids: list[str], group: Any,
+                timeout_s: float = 60.0) -> None:
+    from coordinator.launcher import LaunchError
+    from protocol import keys
+
+    deadline = time.monotonic() + timeout_s
+    want = {keys.alive_agent(deployment, i) for i in ids}
+    while True:
+        group.check()
+        have = bus.alive(keys.alive_agents_prefix(deployment), timeout=0.5)
+        if want <= have:
+            return
+        if time.monotonic() > deadline:
+            raise LaunchError(f"agents {sorted(want - have)} not alive after {timeout_s:g} s")
+        time.sleep(0.1)
+
+
+def _end_to_end(bus: Any, deployment: str, endpoint: str, group: Any, subsystems: int,
+                size: int, coupling: int, seed: int, agents: int | None, parent: str,
+                status: Any) -> dict[str, Any]:
+    from coordinator.bus_transport import RetryPolicy, assign_problem
+    from coordinator.launcher import _split_ids as split_ids
+    from coordinator.parametric import solve_parametric
+    from coordinator.transport import InProcessTransport
+    from plants.random_qp import random_problem
+
+    problem = random_problem(subsystems, size, coupling, seed)
+    print(f"bench: end-to-end problem {subsystems} x {size} variables, {coupling} coupling "
+          "rows; in-process solve", file=status, flush=True)
+    inproc = InProcessTransport(problem)
+    t0 = time.perf_counter()
+    ref = solve_parametric(inproc, problem.n)
+    t_in = time.perf_counter() - t0
+    processes = agents or subsystems
+    groups = split_ids(subsystems, processes)
+    for p, ids in enumerate(groups):
+        group.start(f"agent-{p}", [sys.executable, "-m", "coordinator.service_cli", "agent",
+                                   "--ids", ",".join(ids), "--deployment", deployment,
+                                   "--connect", endpoint, "--heartbeat", "0",
+                                   "--parent-pid", parent])
+    all_ids = [i for g in groups for i in g]
+    _wait_alive(bus, deployment, all_ids, group)
+    print(f"bench: distributed solve over {len(groups)} agent process(es)", file=status,
+          flush=True)
+    transport = assign_problem(bus, deployment, problem, sorted(all_ids),
+                               policy=RetryPolicy(timeout_s=60.0, retries=2))
+    t0 = time.perf_counter()
+    dist = solve_parametric(transport, problem.n)
+    t_dist = time.perf_counter() - t0
+    same = (dist.status == ref.status and dist.iterations == ref.iterations
+            and ref.lam is not None and dist.lam is not None)
+    lam_diff = float(np.max(np.abs(dist.lam - ref.lam), initial=0.0)) if same else None
+    return {
+        "problem": {
+            "generator": "plants.random_qp.random_problem", "kind": "generic",
+            "subsystems": subsystems, "size": size, "coupling": coupling, "seed": seed,
+            "variables": problem.n_vars, "constraint_rows": problem.n_constraints,
+            "agent_processes": len(groups), "status": dist.status,
+        },
+        "newton_iterations": dist.iterations,
+        "agent_solves": dist.info.get("agent_solves"),
+        "newton_iterations_per_s": dist.iterations / t_dist if t_dist > 0 else None,
+        "distributed_wall_s": t_dist,
+        "inprocess_wall_s": t_in,
+        "distributed_over_inprocess": t_dist / t_in if t_in > 0 else None,
+        "same_iterations": dist.iterations == ref.iterations,
+        "max_lambda_diff": lam_diff,
+        "bus_bytes": {"out": transport.stats.bytes_out, "in": transport.stats.bytes_in},
+        "bus_retries": transport.stats.retries,
+    }
+
+
+def run_bench_cli(args: argparse.Namespace) -> int:
+    """Entry of ``paracoord bench bus``."""
+    from coordinator.launcher import LaunchError
+    from protocol.bus.base import BusError
+
+    if args.requests < 1 or args.window < 1 or args.lambda_size < 1 or args.region_rows < 0:
+        print("paracoord bench bus: error: --requests, --window and --lambda-size must be "
+              "positive", file=sys.stderr)
+        return 2
+    try:
+        out = run_bench(args.requests, args.window, args.lambda_size, args.region_rows,
+                        args.subsystems, args.size, args.coupling, args.seed, args.agents,
+                        args.max_seconds, args.skip_solve)
+    except (LaunchError, BusError) as exc:
+        print(f"paracoord bench bus: error: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for k, v in out.items():
+            print(f"{k}: {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 7 and sys.argv[1] == "--serve-echo":
+        _, _, ep, dep, t_arg, r_arg, parent_arg = sys.argv
+        sys.exit(serve_echo(ep, dep, int(t_arg), int(r_arg), int(parent_arg)))
+    print("usage: paracoord bench bus (this module is not a command)", file=sys.stderr)
+    sys.exit(2)

@@ -1,0 +1,256 @@
+"""Python client of a running coordinator: submit a problem or a parameter update, get the result.
+
+Example
+-------
+>>> with Client.connect("tcp/127.0.0.1:7447", deployment="demo") as client:  # doctest: +SKIP
+...     first = client.solve(problem)              # assigns subproblems, solves
+...     nxt = client.update({"s0": {"f": f_new}})  # new vectors, warm-started solve
+
+Real-time MPC reuses structure: :meth:`Client.update` sends only the new
+vectors (``f``, ``b``, ``beq``, ``lb``, ``ub`` per subproblem, and ``n``); the
+agents keep their subproblems, the coordinator warm-starts from the previous
+multipliers.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from agents.local_agent import AgentSettings
+from coordinator.bus_transport import RetryPolicy, new_request_ids, request_with_retries
+from coordinator.parametric import ParametricSettings
+from coordinator.result import SolveResult
+from protocol import keys
+from protocol.bus.base import Bus, BusError, BusTimeoutError, Declaration, RemoteError
+from protocol.codec import CodecLimits, ProtocolError
+from protocol.convert import problem_to_msg, result_from_msg, settings_to_dict
+from protocol.messages import (
+    CoordinatorStatus,
+    ErrorReply,
+    Message,
+    Progress,
+    SolveProblemRequest,
+    SolveReply,
+    StatusRequest,
+    UpdateProblemRequest,
+    VectorUpdate,
+    decode_message,
+    encode_message,
+)
+from protocol.problem import CoupledProblem
+
+__all__ = ["Client", "ServiceError"]
+
+UpdateSpec = Mapping[str, Mapping[str, Any]] | Sequence[VectorUpdate]
+
+
+class ServiceError(RuntimeError):
+    """The coordinator refused or failed a request, or did not answer.
+
+    Attributes
+    ----------
+    kind : str
+        ``"timeout"``, ``"no_agents"``, ``"invalid_problem"``, ``"protocol"``, ...
+    detail : str
+        Explanation.
+    """
+
+    def __init__(self, kind: str, detail: str) -> None:
+        super().__init__(f"{kind}: {detail}")
+        self.kind = kind
+        self.detail = detail
+
+
+class Client:
+    """Client of the coordinator of one deployment.
+
+    Parameters
+    ----------
+    bus : Bus
+        Bus to use (closed by :meth:`close` only when ``own_bus``).
+    deployment : str
+        Deployment name.
+    timeout_s : float
+        Deadline of one attempt of a solve (a solve may take long).
+    retries : int
+        Retries after no reply (same request id: the coordinator does not solve twice).
+    own_bus : bool
+        Close ``bus`` with the client.
+    """
+
+    def __init__(self, bus: Bus, deployment: str, timeout_s: float = 600.0, retries: int = 2,
+                 own_bus: bool = False, limits: CodecLimits | None = None) -> None:
+        self.bus = bus
+        self.deployment = keys.check_name(deployment, "deployment")
+        self.policy = RetryPolicy(timeout_s=timeout_s, retries=retries, backoff_s=0.1)
+        self.own_bus = own_bus
+        self.limits = limits
+        self._ids = new_request_ids()
+        self._lock = threading.Lock()
+
+    @classmethod
+    def connect(cls, endpoints: str | Sequence[str] = "tcp/127.0.0.1:7447",
+                deployment: str = "default", mode: str = "client", **kwargs: Any) -> Client:
+        """A client on its own Zenoh session connected to ``endpoints``."""
+        from protocol.bus.zenoh_bus import ZenohBus, ZenohOptions
+
+        eps = [endpoints] if isinstance(endpoints, str) else list(endpoints)
+        bus = ZenohBus(ZenohOptions(mode=mode, connect=eps))
+        try:
+            return cls(bus, deployment, own_bus=True, **kwargs)
+        except Exception:
+            bus.close()
+            raise
+
+    def _next_id(self) -> str:
+        with self._lock:
+            return next(self._ids)
+
+    def _call(self, key: str, message: Message, expected: type[Message],
+              policy: RetryPolicy | None = None) -> Message:
+        try:
+            data = request_with_retries(self.bus, key, encode_message(message),
+                                        policy or self.policy)
+        except BusTimeoutError as exc:
+            raise ServiceError("timeout", f"no reply from the coordinator of deployment "
+                               f"{self.deployment!r} ({exc}); is it running?") from None
+        except RemoteError as exc:
+            raise ServiceError("internal", str(exc)) from None
+        except BusError as exc:
+            raise ServiceError("bus", str(exc)) from None
+        try:
+            reply = decode_message(data, expected, self.limits)
+        except ProtocolError as exc:
+            raise ServiceError("protocol", str(exc)) from None
+        if isinstance(reply, ErrorReply):
+            raise ServiceError(reply.kind, reply.detail)
+        return reply
+
+    # -- requests --------------------------------------------------------------------------
+
+    def wait_ready(self, timeout_s: float = 30.0, agents: int = 0) -> None:
+        """Wait until the coordinator (and ``agents`` agent ids) are alive.
+
+        Raises
+        ------
+        ServiceError
+            With ``kind="timeout"`` if they are not alive in time.
+        """
+        import time
+
+        deadline = time.monotonic() + timeout_s
+        d = self.deployment
+        while True:
+            coord = bool(self.bus.alive(keys.alive_coordinator(d), timeout=0.5))
+            n = len(self.bus.alive(keys.alive_agents_prefix(d), timeout=0.5)) if agents else 0
+            if coord and n >= agents:
+                return
+            if time.monotonic() >= deadline:
+                raise ServiceError("timeout", f"after {timeout_s:g} s: coordinator "
+                                   f"{'alive' if coord else 'not alive'}, {n}/{agents} agents")
+            time.sleep(0.1)
+
+    def solve(
+        self,
+        problem: CoupledProblem,
+        settings: ParametricSettings | None = None,
+        agent_settings: AgentSettings | None = None,
+        lam0: np.ndarray | None = None,
+        agents: int | None = None,
+        discover_timeout_s: float = 30.0,
+    ) -> SolveResult:
+        """Assign ``problem`` to the deployment's agents and solve it.
+
+        Parameters
+        ----------
+        problem : CoupledProblem
+            The problem.
+        settings : ParametricSettings, optional
+            Coordinator settings.
+        agent_settings : AgentSettings, optional
+            Local solver settings.
+        lam0 : ndarray, optional
+            Warm start.
+        agents : int, optional
+            Wait for (and use) this many agent ids.
+        discover_timeout_s : float
+            How long the coordinator waits for the agents.
+
+        Returns
+        -------
+        SolveResult
+
+        Raises
+        ------
+        ServiceError
+            On refusal (invalid problem, no agents) or no reply.
+        """
+        req = SolveProblemRequest(
+            request_id=self._next_id(), problem=problem_to_msg(problem),
+            settings=settings_to_dict(settings), agent_settings=settings_to_dict(agent_settings),
+            lam0=None if lam0 is None else np.asarray(lam0, dtype=float), agents=agents,
+            discover_timeout_s=discover_timeout_s,
+        )
+        reply = self._call(keys.coordinator_solve(self.deployment), req, SolveReply)
+        assert isinstance(reply, SolveReply)
+        return result_from_msg(reply.result)
+
+    def update(self, updates: UpdateSpec = (), n: np.ndarray | None = None,
+               warm_start: bool = True) -> SolveResult:
+        """New vectors for the assigned problem, then a warm-started solve.
+
+        Parameters
+        ----------
+        updates : mapping or sequence of VectorUpdate
+            ``{"s0": {"f": ..., "ub": ...}, ...}`` or :class:`VectorUpdate` objects.
+        n : ndarray, optional
+            New coupling right-hand side.
+        warm_start : bool
+            Start from the previous multipliers.
+        """
+        if isinstance(updates, Mapping):
+            ups = [VectorUpdate(name=name, **{k: np.asarray(v, dtype=float)
+                                              for k, v in fields.items()})
+                   for name, fields in updates.items()]
+        else:
+            ups = list(updates)
+        req = UpdateProblemRequest(request_id=self._next_id(), updates=ups,
+                                   n=None if n is None else np.asarray(n, dtype=float),
+                                   warm_start=warm_start)
+        reply = self._call(keys.coordinator_update(self.deployment), req, SolveReply)
+        assert isinstance(reply, SolveReply)
+        return result_from_msg(reply.result)
+
+    def status(self, timeout_s: float = 10.0) -> CoordinatorStatus:
+        """The coordinator's status."""
+        reply = self._call(keys.coordinator_status(self.deployment), StatusRequest(),
+                           CoordinatorStatus, RetryPolicy(timeout_s=timeout_s, retries=1))
+        assert isinstance(reply, CoordinatorStatus)
+        return reply
+
+    def on_progress(self, callback: Callable[[Progress], None]) -> Declaration:
+        """Call ``callback(Progress)`` for every coordination round (close the result to stop)."""
+
+        def on_sample(_key: str, payload: bytes) -> None:
+            try:
+                msg = decode_message(payload, Progress, self.limits)
+            except ProtocolError:
+                return
+            if isinstance(msg, Progress):
+                callback(msg)
+
+        return self.bus.subscribe(keys.coordinator_progress(self.deployment), on_sample)
+
+    def close(self) -> None:
+        if self.own_bus:
+            self.bus.close()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

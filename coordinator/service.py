@@ -1,0 +1,400 @@
+"""The coordinator process: discovers agents, assigns subproblems, runs Newton over the bus.
+
+Clients (:mod:`coordinator.client`) talk to it through three queryables
+(keys in :mod:`protocol.keys`):
+
+``coordinator/solve``
+    A whole problem: it is validated, its subproblems are assigned to the
+    live agent ids (kept where an agent already holds the same content), and
+    :func:`~coordinator.parametric.solve_parametric` runs over a
+    :class:`~coordinator.bus_transport.BusTransport`.
+``coordinator/update``
+    A parameter update of the assigned problem (new ``f``, ``b``, ``beq``,
+    ``lb``, ``ub`` per subproblem, new ``n``): the agents update in place
+    and the solve is warm-started from the previous multipliers (real-time MPC).
+``coordinator/status``
+    Agents seen, their heartbeat ages, the last result.
+
+Every round's progress is published on ``coordinator/progress``. Requests are
+idempotent by request id (a client retry after a lost reply gets the cached
+reply, the problem is not solved twice).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from agents.errors import AgentError
+from agents.local_agent import AgentSettings
+from coordinator.bus_transport import (
+    BusTransport,
+    RetryPolicy,
+    assign_problem,
+    discover_agents,
+    update_problem,
+)
+from coordinator.parametric import ParametricSettings, solve_parametric
+from coordinator.result import SolveResult
+from protocol import keys
+from protocol.bus.base import (
+    Bus,
+    BusTimeoutError,
+    Declaration,
+    LatestValue,
+    PeriodicPublisher,
+    ReplyCache,
+)
+from protocol.codec import CodecLimits, ProtocolError
+from protocol.convert import (
+    apply_update,
+    problem_from_msg,
+    result_to_msg,
+    settings_from_dict,
+)
+from protocol.messages import (
+    AgentStatus,
+    CoordinatorStatus,
+    ErrorReply,
+    Heartbeat,
+    Progress,
+    SolveProblemRequest,
+    SolveReply,
+    StatusRequest,
+    UpdateProblemRequest,
+    decode_message,
+    encode_message,
+)
+from protocol.problem import CoupledProblem
+from protocol.validation import ProblemError, validate_problem
+
+__all__ = ["CoordinatorService", "ServiceSettings"]
+
+log = logging.getLogger("paracoord.coordinator")
+
+
+@dataclass(frozen=True)
+class ServiceSettings:
+    """Settings of the coordinator process.
+
+    Attributes
+    ----------
+    policy : RetryPolicy
+        Per-request timeout and retries towards agents.
+    heartbeat_period_s : float or None
+        Period of the coordinator's own heartbeat (``None``: none).
+    stale_after_s : float
+        Heartbeat age above which an agent is reported stale.
+    limits : CodecLimits or None
+        Decode limits.
+    """
+
+    policy: RetryPolicy = field(default_factory=RetryPolicy)
+    heartbeat_period_s: float | None = 1.0
+    stale_after_s: float = 5.0
+    limits: CodecLimits | None = None
+
+
+class CoordinatorService:
+    """Serve the coordinator's queryables on a bus.
+
+    Parameters
+    ----------
+    bus : Bus
+        The bus (not closed by the service).
+    deployment : str
+        Deployment name.
+    settings : ServiceSettings, optional
+        Service settings.
+    """
+
+    def __init__(self, bus: Bus, deployment: str, settings: ServiceSettings | None = None) -> None:
+        self.bus = bus
+        self.deployment = keys.check_name(deployment, "deployment")
+        self.settings = settings or ServiceSettings()
+        self.problem: CoupledProblem | None = None
+        self.transport: BusTransport | None = None
+        self.parametric = ParametricSettings()
+        self.lam: np.ndarray | None = None
+        self.last: SolveResult | None = None
+        self.solves = 0
+        self._lock = threading.Lock()
+        self._cache = ReplyCache(64)
+        self._started = time.monotonic()
+        self._decls: list[Declaration | PeriodicPublisher | LatestValue] = []
+        d = self.deployment
+        try:
+            self._heartbeats = LatestValue(bus, keys.agent_status_all(d), self._decode_heartbeat)
+            self._decls.append(self._heartbeats)
+            self._decls.append(bus.serve(keys.coordinator_solve(d), self._handle_solve))
+            self._decls.append(bus.serve(keys.coordinator_update(d), self._handle_update))
+            self._decls.append(bus.serve(keys.coordinator_status(d), self._handle_status))
+            if self.settings.heartbeat_period_s:
+                self._decls.append(PeriodicPublisher(bus, keys.coordinator_status_topic(d),
+                                                     self.settings.heartbeat_period_s,
+                                                     self._heartbeat()))
+            self._decls.append(bus.declare_alive(keys.alive_coordinator(d)))
+        except Exception:
+            self.close()
+            raise
+
+    # -- helpers -------------------------------------------------------------------------
+
+    def _decode_heartbeat(self, payload: bytes) -> Heartbeat:
+        msg = decode_message(payload, Heartbeat, self.settings.limits)
+        assert isinstance(msg, Heartbeat)
+        return msg
+
+    def _heartbeat(self):
+        seq = iter(range(1 << 62))
+        host, pid = socket.gethostname(), os.getpid()
+
+        def produce() -> bytes:
+            return encode_message(Heartbeat(
+                role="coordinator", id="coordinator", seq=next(seq), time=time.time(),
+                uptime_s=time.monotonic() - self._started, pid=pid, host=host,
+                problem_id=None if self.transport is None else self.transport.problem_id,
+                subproblems=[] if self.problem is None else [s.name for s in
+                                                             self.problem.subproblems],
+                solves=self.solves,
+            ))
+
+        return produce
+
+    def _error(self, request_id: str | None, kind: str, detail: str) -> bytes:
+        return encode_message(ErrorReply(request_id=request_id, agent=None, kind=kind,
+                                         detail=detail))
+
+    def _progress(self, request_id: str):
+        key = keys.coordinator_progress(self.deployment)
+
+        def publish(info: dict[str, Any]) -> None:
+            try:
+                self.bus.publish(key, encode_message(Progress(
+                    request_id=request_id, iteration=int(info.get("iteration", 0)),
+                    residual=float(info.get("residual", float("nan"))),
+                    dual=float(info.get("dual", float("nan"))),
+                    effective=float(info.get("effective", 0.0)),
+                )))
+            except Exception as exc:  # progress is best effort
+                log.debug("progress publish failed: %s", exc)
+
+        return publish
+
+    def _reply(self, request_id: str, result: SolveResult) -> bytes:
+        return encode_message(SolveReply(request_id=request_id, result=result_to_msg(result)))
+
+    def _run(self, request_id: str, lam0: np.ndarray | None) -> SolveResult:
+        assert self.transport is not None and self.problem is not None
+        t0 = time.perf_counter()
+        stats_before = (self.transport.stats.requests, self.transport.stats.retries)
+        result = solve_parametric(self.transport, self.problem.n, self.parametric, lam0,
+                                  progress=self._progress(request_id))
+        self.solves += 1
+        if result.lam is not None and result.status == "optimal":
+            self.lam = np.asarray(result.lam, dtype=float).copy()
+        stats = self.transport.stats
+        result.info["wall_time_s"] = time.perf_counter() - t0
+        result.info["placement"] = dict(self.transport.placement)
+        result.info["bus_requests"] = stats.requests - stats_before[0]
+        result.info["bus_retries"] = stats.retries - stats_before[1]
+        result.info["warm_start"] = lam0 is not None
+        self.last = result
+        return result
+
+    # -- handlers -----------------------------------------------------------------------------
+
+    def _handle_solve(self, payload: bytes) -> bytes:
+        try:
+            msg = decode_message(payload, SolveProblemRequest, self.settings.limits)
+        except ProtocolError as exc:
+            return self._error(None, "protocol", str(exc))
+        assert isinstance(msg, SolveProblemRequest)
+        return self._cache.run(msg.request_id, lambda: self._solve(msg))
+
+    def _solve(self, msg: SolveProblemRequest) -> bytes:
+        rid = msg.request_id
+        try:
+            problem = problem_from_msg(msg.problem)
+            validate_problem(problem)
+            parametric = settings_from_dict(ParametricSettings, msg.settings)
+            agent_settings = settings_from_dict(AgentSettings, msg.agent_settings)
+        except ProblemError as exc:
+            return self._error(rid, "invalid_problem", str(exc))
+        except ProtocolError as exc:
+            return self._error(rid, "protocol", str(exc))
+        with self._lock:
+            try:
+                ids = discover_agents(self.bus, self.deployment, msg.agents,
+                                      timeout_s=msg.discover_timeout_s)
+            except BusTimeoutError as exc:
+                return self._error(rid, "no_agents", str(exc))
+            if msg.agents is not None:
+                ids = ids[: max(msg.agents, 1)] if len(ids) > msg.agents else ids
+            try:
+                transport = assign_problem(self.bus, self.deployment, problem, ids,
+                                           problem_id=uuid.uuid4().hex[:16],
+                                           settings=agent_settings, policy=self.settings.policy,
+                                           limits=self.settings.limits)
+            except AgentError as exc:
+                return self._error(rid, exc.kind, str(exc))
+            self.problem, self.transport, self.parametric = problem, transport, parametric
+            self.lam = None
+            log.info("solving problem %s on agents %s", transport.problem_id, ids)
+            result = self._run(rid, msg.lam0)
+            return self._reply(rid, result)
+
+    def _handle_update(self, payload: bytes) -> bytes:
+        try:
+            msg = decode_message(payload, UpdateProblemRequest, self.settings.limits)
+        except ProtocolError as exc:
+            return self._error(None, "protocol", str(exc))
+        assert isinstance(msg, UpdateProblemRequest)
+        return self._cache.run(msg.request_id, lambda: self._update(msg))
+
+    def _update(self, msg: UpdateProblemRequest) -> bytes:
+        rid = msg.request_id
+        with self._lock:
+            if self.problem is None or self.transport is None:
+                return self._error(rid, "not_assigned", "no problem has been solved yet: "
+                                   "submit a whole problem first")
+            problem = self.problem
+            by_name = {s.name: s for s in problem.subproblems}
+            try:
+                subs = dict(by_name)
+                for upd in msg.updates:
+                    if upd.name not in subs:
+                        raise ProtocolError(f"no subproblem named {upd.name!r} (have "
+                                            f"{sorted(subs)})", "updates")
+                    subs[upd.name] = apply_update(subs[upd.name], upd)
+                n = problem.n if msg.n is None else np.asarray(msg.n, dtype=float)
+                if n.shape != problem.n.shape:
+                    raise ProtocolError(f"n has shape {n.shape}, expected {problem.n.shape}", "n")
+                updated = CoupledProblem([subs[s.name] for s in problem.subproblems], n,
+                                         dict(problem.meta))
+                validate_problem(updated)
+            except ProblemError as exc:
+                return self._error(rid, "invalid_problem", str(exc))
+            except ProtocolError as exc:
+                return self._error(rid, "protocol", str(exc))
+            try:
+                update_problem(self.transport, msg.updates)
+            except AgentError as exc:
+                return self._error(rid, exc.kind, str(exc))
+            self.problem = updated
+            lam0 = self.lam if msg.warm_start else None
+            result = self._run(rid, lam0)
+            return self._reply(rid, result)
+
+    def _handle_status(self, payload: bytes) -> bytes:
+        try:
+            decode_message(payload, StatusRequest, self.settings.limits)
+        except ProtocolError as exc:
+            return self._error(None, "protocol", str(exc))
+        return encode_message(self.status())
+
+    def status(self) -> CoordinatorStatus:
+        """What the coordinator knows now."""
+        d = self.deployment
+        try:
+            alive = {keys.id_from_alive_key(d, k) for k in
+                     self.bus.alive(keys.alive_agents_prefix(d), timeout=1.0)}
+        except Exception:
+            alive = set()
+        alive.discard(None)
+        seen = {k.rsplit("/", 1)[-1] for k in self._heartbeats.keys_seen()}
+        agents = []
+        for agent_id in sorted(alive | seen):
+            key = keys.agent_status(d, agent_id)
+            hb = self._heartbeats.get(key)
+            agents.append(AgentStatus(
+                id=agent_id, alive=agent_id in alive, heartbeat_age_s=self._heartbeats.age(key),
+                subproblems=list(hb.subproblems) if hb is not None else [],
+            ))
+        return CoordinatorStatus(
+            deployment=d, pid=os.getpid(),
+            problem_id=None if self.transport is None else self.transport.problem_id,
+            agents=agents, solves=self.solves,
+            last_status=None if self.last is None else self.last.status,
+        )
+
+    # -- lifetime ---------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Withdraw the liveliness token, stop serving (idempotent)."""
+        decls, self._decls = self._decls, []
+        for decl in reversed(decls):
+            try:
+                decl.close()
+            except Exception as exc:
+                log.debug("close failed: %s", exc)
+
+    def __enter__(self) -> CoordinatorService:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ----------------------------------------------------------------- process entry
+
+
+def add_coordinator_arguments(parser: Any) -> None:
+    """Flags of ``paracoord coordinator``."""
+    from agents.process import add_runtime_arguments
+    from protocol.bus.zenoh_bus import add_zenoh_arguments
+
+    parser.add_argument("--deployment", "-d", default="default",
+                        help="Deployment name (default 'default').")
+    parser.add_argument("--request-timeout", type=float, default=30.0, metavar="SECONDS",
+                        help="Deadline of one request to an agent (default 30 s).")
+    parser.add_argument("--retries", type=int, default=3,
+                        help="Retries of a request that got no reply (default 3).")
+    parser.add_argument("--heartbeat", type=float, default=1.0, metavar="SECONDS",
+                        help="Heartbeat period (default 1 s; 0 disables).")
+    add_zenoh_arguments(parser)
+    add_runtime_arguments(parser)
+
+
+def run_coordinator(args: Any) -> int:
+    """Entry of ``paracoord coordinator`` (returns the exit code)."""
+    import sys
+
+    from agents.process import DEFAULT_ENDPOINT, ProcessRuntime, setup_logging
+    from protocol.bus.base import BusError
+    from protocol.bus.zenoh_bus import ZenohBus, zenoh_options_from_args
+
+    setup_logging(args.log_level)
+    runtime = ProcessRuntime(args.parent_pid).install()
+    if args.request_timeout <= 0 or args.retries < 0:
+        print("paracoord coordinator: error: --request-timeout must be positive and "
+              "--retries non-negative", file=sys.stderr)
+        return 2
+    try:
+        keys.check_name(args.deployment, "deployment")
+    except ValueError as exc:
+        print(f"paracoord coordinator: error: {exc}", file=sys.stderr)
+        return 2
+    settings = ServiceSettings(
+        policy=RetryPolicy(timeout_s=args.request_timeout, retries=args.retries),
+        heartbeat_period_s=args.heartbeat or None,
+    )
+    options = zenoh_options_from_args(args, default_connect=[DEFAULT_ENDPOINT])
+    try:
+        with ZenohBus(options) as bus, CoordinatorService(bus, args.deployment, settings):
+            print(f"paracoord coordinator: serving deployment {args.deployment!r} via "
+                  f"{options.describe()}", flush=True)
+            reason = runtime.wait()
+            log.info("coordinator stopping: %s", reason)
+    except BusError as exc:
+        print(f"paracoord coordinator: error: {exc}", file=sys.stderr)
+        return 1
+    return 0

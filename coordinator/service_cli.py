@@ -1,0 +1,269 @@
+"""Subcommands of the distributed runtime: ``agent``, ``coordinator``, ``router``, ``launch``,
+``submit`` and ``bench bus``.
+
+The main CLI (``coordinator.cli``) calls :func:`register` with its subparsers
+object and :func:`register_bench` with the subparsers of ``paracoord bench``.
+Every subparser sets ``func=handler`` where ``handler(args) -> int`` returns the
+exit code; handlers print clear messages, never a traceback.
+
+This module also runs stand-alone (``python -m coordinator.service_cli agent ...``);
+the launcher starts its child processes that way.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from typing import Any
+
+__all__ = ["build_parser", "main", "register", "register_bench"]
+
+Handler = Callable[[argparse.Namespace], int]
+
+
+def _guard(name: str, handler: Handler) -> Handler:
+    """Run ``handler``; an unexpected exception becomes a one-line message and exit code 1."""
+
+    def run(args: argparse.Namespace) -> int:
+        try:
+            return int(handler(args) or 0)
+        except KeyboardInterrupt:
+            print(f"paracoord {name}: interrupted", file=sys.stderr)
+            return 130
+        except Exception as exc:
+            print(f"paracoord {name}: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+            return 1
+
+    return run
+
+
+# ----------------------------------------------------------------- handlers
+
+
+def _agent(args: argparse.Namespace) -> int:
+    from agents.process import run_agent
+
+    return run_agent(args)
+
+
+def _coordinator(args: argparse.Namespace) -> int:
+    from coordinator.service import run_coordinator
+
+    return run_coordinator(args)
+
+
+def _router(args: argparse.Namespace) -> int:
+    from coordinator.router import run_router
+
+    return run_router(args)
+
+
+def _launch(args: argparse.Namespace) -> int:
+    from coordinator.launcher import run_launch
+
+    return run_launch(args)
+
+
+def _read_updates(path: str) -> tuple[dict[str, dict[str, Any]], list[float] | None, bool]:
+    """``{"updates": {"s0": {"f": [...], "ub": [...]}}, "n": [...], "warm_start": true}``."""
+    with open(path, encoding="utf-8") as fh:
+        doc = json.load(fh)
+    if not isinstance(doc, dict):
+        raise ValueError("an update file holds one JSON object")
+    unknown = set(doc) - {"updates", "n", "warm_start"}
+    if unknown:
+        raise ValueError(f"unknown key(s) {sorted(unknown)} in {path} "
+                         "(allowed: updates, n, warm_start)")
+    updates = doc.get("updates", {})
+    if not isinstance(updates, dict):
+        raise ValueError("'updates' maps subproblem names to {field: vector}")
+    for name, fields in updates.items():
+        if not isinstance(fields, dict):
+            raise ValueError(f"updates[{name!r}] must map field names to vectors")
+        bad = set(fields) - {"f", "b", "beq", "lb", "ub"}
+        if bad:
+            raise ValueError(f"updates[{name!r}]: unknown field(s) {sorted(bad)} "
+                             "(allowed: f, b, beq, lb, ub)")
+    return updates, doc.get("n"), bool(doc.get("warm_start", True))
+
+
+def _submit(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from agents.process import DEFAULT_ENDPOINT
+    from coordinator.client import Client, ServiceError
+    from protocol.bus.base import BusError
+    from protocol.bus.zenoh_bus import ZenohBus, zenoh_options_from_args
+
+    problem = None
+    updates: dict[str, dict[str, Any]] = {}
+    n = None
+    warm = True
+    try:
+        if args.problem:
+            from protocol.qpformat import load_problem
+
+            problem = load_problem(args.problem)
+        elif args.update:
+            updates, n, warm = _read_updates(args.update)
+    except (OSError, ValueError) as exc:
+        print(f"paracoord submit: error: {exc}", file=sys.stderr)
+        return 2
+    options = zenoh_options_from_args(args, default_connect=[DEFAULT_ENDPOINT])
+    try:
+        with ZenohBus(options) as bus, Client(bus, args.deployment,
+                                              timeout_s=args.timeout) as client:
+            if args.status:
+                st = client.status()
+                print(json.dumps(st.model_dump(mode="json")) if args.json else _status_text(st))
+                return 0
+            if problem is not None:
+                result = client.solve(problem, agents=args.agents,
+                                      discover_timeout_s=args.discover_timeout)
+            else:
+                result = client.update(updates, None if n is None else np.asarray(n, float),
+                                       warm_start=warm)
+    except ServiceError as exc:
+        print(f"paracoord submit: error: {exc}", file=sys.stderr)
+        return 1
+    except BusError as exc:
+        print(f"paracoord submit: error: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(result.to_json()))
+    else:
+        print(f"status: {result.status}\nobjective: {result.objective}\n"
+              f"rounds: {result.iterations}\ncoupling residual: {result.coupling_residual:.3e}\n"
+              f"solve time: {result.solve_time_s:.3f} s"
+              + (f"\nmessage: {result.message}" if result.message else ""))
+    return 0 if result.status == "optimal" else 3
+
+
+def _status_text(st: Any) -> str:
+    lines = [f"deployment {st.deployment}: coordinator pid {st.pid}, problem {st.problem_id}, "
+             f"{st.solves} solve(s), last status {st.last_status}"]
+    for a in st.agents:
+        age = "-" if a.heartbeat_age_s is None else f"{a.heartbeat_age_s:.1f} s"
+        lines.append(f"  agent {a.id}: {'alive' if a.alive else 'gone'}, heartbeat {age}, "
+                     f"subproblems {','.join(a.subproblems) or '-'}")
+    return "\n".join(lines)
+
+
+def _bench_bus(args: argparse.Namespace) -> int:
+    from coordinator.bench_bus import run_bench_cli
+
+    return run_bench_cli(args)
+
+
+# ----------------------------------------------------------------- registration
+
+
+def register(subparsers: Any) -> None:
+    """Add ``agent``, ``coordinator``, ``router``, ``launch`` and ``submit`` to ``subparsers``."""
+    from agents.process import add_agent_arguments, add_runtime_arguments
+    from coordinator.launcher import FAMILIES, add_launch_arguments
+    from coordinator.service import add_coordinator_arguments
+    from protocol.bus.zenoh_bus import add_zenoh_arguments
+
+    p = subparsers.add_parser("agent", help="Serve local agents on the bus.",
+                              description="Serve one or several agent ids on the bus: "
+                              "liveliness token, queryables, heartbeat, warm-start cache.")
+    add_agent_arguments(p)
+    p.set_defaults(func=_guard("agent", _agent))
+
+    p = subparsers.add_parser("coordinator", help="Run the coordinator service.",
+                              description="Discover agents by liveliness, assign subproblems, "
+                              "run the Newton loop over the bus, serve client requests.")
+    add_coordinator_arguments(p)
+    p.set_defaults(func=_guard("coordinator", _coordinator))
+
+    p = subparsers.add_parser("router", help="Run a Zenoh router (no zenohd needed).",
+                              description="A Zenoh session in router mode, multicast "
+                              "scouting off, explicit listen endpoints.")
+    p.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
+                   help="Listen endpoint (repeatable; default tcp/127.0.0.1:7447; use "
+                   "tcp/0.0.0.0:7447 for multi-host).")
+    p.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
+                   help="Other router to connect to (repeatable).")
+    p.add_argument("--config", "-c", default=None, metavar="FILE",
+                   help="A Zenoh JSON5 configuration file (e.g. docker/zenoh-router.json5).")
+    p.add_argument("--no-multicast-scouting", dest="multicast_scouting", action="store_false",
+                   default=False, help="Disable multicast scouting (the default).")
+    p.add_argument("--multicast-scouting", dest="multicast_scouting", action="store_true",
+                   help="Enable multicast scouting.")
+    p.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
+                   help="Extra Zenoh setting (repeatable).")
+    p.add_argument("--deployment", "-d", default=None,
+                   help="Declare the router alive in this deployment.")
+    add_runtime_arguments(p)
+    p.set_defaults(func=_guard("router", _router))
+
+    p = subparsers.add_parser("launch", help="Start router, coordinator and agents; solve.",
+                              description="Start router, coordinator and agents as separate "
+                              "processes on loopback, solve one problem, print the result, stop "
+                              "everything (also on Ctrl-C).")
+    fams = p.add_subparsers(dest="family", metavar="FAMILY")
+    fams.required = True
+    for fam in FAMILIES.values():
+        fp = fams.add_parser(fam.name, help=fam.help, description=fam.help)
+        fam.add_arguments(fp)
+        add_launch_arguments(fp)
+        fp.set_defaults(func=_guard(f"launch {fam.name}", _launch))
+
+    p = subparsers.add_parser("submit", help="Submit a problem or an update to a coordinator.",
+                              description="Submit a problem file, or a parameter update of the "
+                              "assigned problem, to a running coordinator; print the result.")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("problem", nargs="?", default=None, metavar="FILE",
+                      help="A paracoord-qp problem file.")
+    what.add_argument("--update", metavar="JSON", default=None,
+                      help='Update file: {"updates": {"s0": {"f": [...]}}, "n": [...]}.')
+    what.add_argument("--status", action="store_true", help="Print the coordinator's status.")
+    p.add_argument("--deployment", "-d", default="default", help="Deployment name.")
+    p.add_argument("--agents", type=int, default=None, help="Wait for this many agent ids.")
+    p.add_argument("--discover-timeout", type=float, default=30.0, metavar="SECONDS",
+                   help="How long the coordinator waits for agents (default 30 s).")
+    p.add_argument("--timeout", type=float, default=600.0, metavar="SECONDS",
+                   help="Deadline of the request (default 600 s).")
+    p.add_argument("--json", action="store_true", help="Print JSON.")
+    add_zenoh_arguments(p)
+    p.set_defaults(func=_guard("submit", _submit))
+
+
+def register_bench(bench_subparsers: Any) -> None:
+    """Add ``bus`` under ``paracoord bench``."""
+    from coordinator.bench_bus import add_bench_arguments
+
+    p = bench_subparsers.add_parser("bus", help="Benchmark the bus: latency, throughput, "
+                                    "distributed vs in-process solve.",
+                                    description="Round-trip latency of a solve request with a "
+                                    "realistic piece reply, pieces/s and MB/s through one "
+                                    "coordinator, and a full solve distributed vs in-process.")
+    add_bench_arguments(p)
+    p.set_defaults(func=_guard("bench bus", _bench_bus))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """A parser with only this module's subcommands (for ``python -m coordinator.service_cli``)."""
+    parser = argparse.ArgumentParser(prog="paracoord", description="paracoord distributed "
+                                     "runtime.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    register(sub)
+    bench = sub.add_parser("bench", help="Benchmarks.")
+    bench_sub = bench.add_subparsers(dest="bench", metavar="BENCH")
+    bench_sub.required = True
+    register_bench(bench_sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run one subcommand; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
