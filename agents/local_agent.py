@@ -58,7 +58,7 @@ class AgentSettings:
 
     active_tol: float = 1e-11
     rank_tol: float = 1e-9
-    prox_eps: float = 1e-6
+    prox_eps: float = 1e-2
     pd_tol: float = 1e-8
     primal_tol: float = 1e-10
     dual_tol: float = 1e-12
@@ -131,7 +131,9 @@ class LocalAgent:
         self.solves = 0
 
     def _set_linear_cost(self) -> None:
+        # J + eps/2 |x - c|^2 = 1/2 x'(H + eps I)x + (f - eps c)'x + eps/2 |c|^2.
         self._f_eff = self._f - self._eps * self._centre
+        self._prox_constant = 0.5 * self._eps * float(self._centre @ self._centre)
         self._Fw = sla.solve_triangular(self._L, self._f_eff, lower=True)
 
     def _solve(self, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -189,7 +191,7 @@ class LocalAgent:
             rows=self.rows,
             Q=data.Q,
             q=data.q,
-            c=data.c,
+            c=data.c + self._prox_constant,
             region_H=data.region_H,
             region_k=data.region_k,
             lam=lam.copy(),
@@ -204,7 +206,7 @@ class LocalAgent:
         lam = np.asarray(lam, dtype=float)
         x, _mu = self._solve(lam)
         Mx = self._M @ x
-        value = float(0.5 * x @ (self._Hreg @ x) + self._f_eff @ x + lam @ Mx)
+        value = float(0.5 * x @ (self._Hreg @ x) + self._f_eff @ x + lam @ Mx) + self._prox_constant
         self._last_x = x
         return DualPoint(agent=self.name, rows=self.rows, value=value, gradient=Mx, x=x)
 

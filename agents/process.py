@@ -20,6 +20,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable
 
 __all__ = ["ProcessRuntime", "add_agent_arguments", "add_runtime_arguments", "run_agent"]
@@ -69,6 +70,21 @@ class ProcessRuntime:
             return True
         return True
 
+    def exit_deadline(self, seconds: float = 3.0, code: int = 0) -> None:
+        """Hard-exit the process if shutting down takes longer than ``seconds``.
+
+        Closing a Zenoh session over a dead link can block; a stopped process
+        must still go away.
+        """
+
+        def expire() -> None:
+            time.sleep(seconds)
+            sys.stderr.write(f"shutdown took longer than {seconds:g} s; exiting\n")
+            sys.stderr.flush()
+            os._exit(code)
+
+        threading.Thread(target=expire, name="exit-deadline", daemon=True).start()
+
     def wait(self, tick: Callable[[], None] | None = None, period_s: float = 0.25) -> str:
         """Block until stopped (signal, parent gone, or :attr:`stop` set); the reason."""
         while not self.stop.wait(period_s):
@@ -88,6 +104,25 @@ def add_runtime_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
 
 
+def add_limit_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--max-message-mb``: size limit of decoded messages and arrays."""
+    parser.add_argument("--max-message-mb", type=float, default=None, metavar="MB",
+                        help="Largest message (and array) accepted, in MiB (default 512).")
+
+
+def limits_from_args(args: argparse.Namespace):
+    """:class:`protocol.codec.CodecLimits` from ``--max-message-mb`` (``None``: defaults)."""
+    from protocol.codec import CodecLimits
+
+    mb = getattr(args, "max_message_mb", None)
+    if mb is None:
+        return None
+    if mb <= 0:
+        raise ValueError("--max-message-mb must be positive")
+    size = int(mb * 1024 * 1024)
+    return CodecLimits(max_message_bytes=size, max_array_bytes=size)
+
+
 def setup_logging(level: str) -> None:
     logging.basicConfig(level=getattr(logging, level, logging.WARNING), stream=sys.stderr,
                         format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
@@ -97,10 +132,13 @@ def add_agent_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags of ``paracoord agent``."""
     from protocol.bus.zenoh_bus import add_zenoh_arguments
 
-    parser.add_argument("--deployment", "-d", default="default",
-                        help="Deployment name (default 'default').")
+    parser.add_argument("--deployment", "-d",
+                        default=os.environ.get("PARACOORD_DEPLOYMENT", "default"),
+                        help="Deployment name (default $PARACOORD_DEPLOYMENT or 'default').")
     who = parser.add_mutually_exclusive_group(required=True)
-    who.add_argument("--id", dest="agent_id", help="Agent id served by this process.")
+    who.add_argument("--id", dest="agent_id", help="Agent id served by this process "
+                     "('{hostname}' is replaced by the host name: one id per container "
+                     "replica).")
     who.add_argument("--ids", help="Comma-separated agent ids served by this process.")
     parser.add_argument("--problem", metavar="FILE", default=None,
                         help="Read subproblems from a paracoord-qp file (.json or .msgpack): "
@@ -110,13 +148,22 @@ def add_agent_arguments(parser: argparse.ArgumentParser) -> None:
                         help="With --problem and one id: comma-separated subproblem names.")
     parser.add_argument("--heartbeat", type=float, default=1.0, metavar="SECONDS",
                         help="Heartbeat period (default 1 s; 0 disables).")
+    add_limit_arguments(parser)
     add_zenoh_arguments(parser)
     add_runtime_arguments(parser)
 
 
+def _hostname_chunk() -> str:
+    import re
+    import socket
+
+    return re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname()) or "host"
+
+
 def _ids(args: argparse.Namespace) -> list[str]:
     raw = [args.agent_id] if args.agent_id else (args.ids or "").split(",")
-    ids = [i.strip() for i in raw if i.strip()]
+    host = _hostname_chunk()
+    ids = [i.strip().replace("{hostname}", host) for i in raw if i.strip()]
     if not ids:
         raise ValueError("no agent id given")
     return ids
@@ -137,6 +184,7 @@ def run_agent(args: argparse.Namespace) -> int:
             keys.check_name(i, "agent id")
         keys.check_name(args.deployment, "deployment")
         preload = _preload(args, ids) if args.problem else {}
+        limits = limits_from_args(args)
     except (ValueError, OSError) as exc:
         print(f"paracoord agent: error: {exc}", file=sys.stderr)
         return 2
@@ -144,7 +192,7 @@ def run_agent(args: argparse.Namespace) -> int:
     try:
         with ZenohBus(options) as bus:
             server = AgentServer(bus, args.deployment, ids=ids,
-                                 heartbeat_period_s=args.heartbeat or None)
+                                 heartbeat_period_s=args.heartbeat or None, limits=limits)
             try:
                 for agent_id, subs in preload.items():
                     server.preload(agent_id, subs)
@@ -153,6 +201,7 @@ def run_agent(args: argparse.Namespace) -> int:
                 reason = runtime.wait()
                 log.info("agent process stopping: %s", reason)
             finally:
+                runtime.exit_deadline()
                 server.close()
     except BusError as exc:
         print(f"paracoord agent: error: {exc}", file=sys.stderr)

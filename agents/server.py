@@ -285,8 +285,17 @@ class AgentServer:
 
     @staticmethod
     def _rebuilt(held: _Held, sub: Subproblem, settings: AgentSettings) -> _Held:
-        # LocalAgent has no in-place vector update yet: rebuild it (refactorizes H).
-        del held
+        """The held agent with new vectors: updated in place when the agent can, else rebuilt.
+
+        ``LocalAgent.update_vectors(f=, b=, beq=, lb=, ub=)`` (each ``None`` = unchanged)
+        keeps the factorization of ``H`` and the daqp warm start; without it the
+        agent is rebuilt from the updated subproblem (same answers, refactorized).
+        """
+        update = getattr(held.agent, "update_vectors", None)
+        if callable(update):
+            update(f=sub.f, b=sub.b, beq=sub.beq, lb=sub.lb, ub=sub.ub)
+            digest = subproblem_digest(sub)
+            return _Held(sub, digest, held.agent, subproblem_summary(sub, digest))
         return _hold(sub, settings)
 
     def _solve(self, slot: AgentSlot, msg: SolveRequest) -> Message:

@@ -55,10 +55,10 @@ def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Critical-region rows of the echo piece (default 300).")
     parser.add_argument("--subsystems", type=int, default=8,
                         help="Subproblems of the end-to-end problem (default 8).")
-    parser.add_argument("--size", type=int, default=100,
-                        help="Variables per subproblem (default 100).")
-    parser.add_argument("--coupling", type=int, default=60,
-                        help="Coupling rows (default 60).")
+    parser.add_argument("--size", type=int, default=300,
+                        help="Variables per subproblem (default 300: Barcelona-like size).")
+    parser.add_argument("--coupling", type=int, default=200,
+                        help="Coupling rows (default 200).")
     parser.add_argument("--seed", type=int, default=0, help="Seed (default 0).")
     parser.add_argument("--agents", type=int, default=None,
                         help="Agent processes of the end-to-end solve (default: one per "
@@ -100,6 +100,7 @@ def serve_echo(endpoint: str, deployment: str, t: int, r: int, parent_pid: int |
         bus.declare_alive(keys.alive_agent(deployment, ECHO_ID))
         print("echo ready", flush=True)
         runtime.wait()
+        runtime.exit_deadline()
     return 0
 
 
@@ -113,8 +114,8 @@ def run_bench(
     lambda_size: int = 64,
     region_rows: int = 300,
     subsystems: int = 8,
-    size: int = 100,
-    coupling: int = 60,
+    size: int = 300,
+    coupling: int = 200,
     seed: int = 0,
     agents: int | None = None,
     max_seconds: float = 30.0,
@@ -138,7 +139,7 @@ def run_bench(
         group = ProcessGroup(Path(logs))
         try:
             group.start("router", [*py, "coordinator.service_cli", "router", "--listen",
-                                   endpoint, "--parent-pid", parent])
+                                   endpoint, "--deployment", deployment, "--parent-pid", parent])
             if not wait_for_port(endpoint, 30.0):
                 group.check()
                 raise LaunchError("router did not start")

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import math
 import os
 import signal
 import subprocess
@@ -259,7 +258,8 @@ def launch(
     agents : int
         Agent processes.
     ids_per_agent : int, optional
-        Agent ids per process (default: enough for one subproblem per id).
+        Agent ids per process (default: one id per subproblem, spread round-robin
+        over the processes).
     deployment : str, optional
         Deployment name (default a fresh unique one).
     port : int, optional
@@ -298,8 +298,8 @@ def launch(
     if agents < 1:
         raise ValueError("--agents must be at least 1")
     n_sub = len(problem.subproblems)
-    per = ids_per_agent or max(1, math.ceil(n_sub / agents))
-    groups = _split_ids(per * agents, agents)
+    n_ids = ids_per_agent * agents if ids_per_agent else max(n_sub, agents)
+    groups = _split_ids(n_ids, agents)
     deployment = deployment or f"launch-{os.getpid()}-{uuid.uuid4().hex[:6]}"
     port = port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -493,7 +493,8 @@ def run_launch(args: argparse.Namespace) -> int:
     def show(outcome: LaunchOutcome) -> None:
         if args.json:
             doc = {"result": outcome.result.to_json(), "deployment": outcome.deployment,
-                   "agents": outcome.agents, "wall_time_s": outcome.wall_time_s,
+                   "endpoint": outcome.endpoint, "agents": outcome.agents,
+                   "wall_time_s": outcome.wall_time_s,
                    "startup_s": outcome.startup_s, "pids": outcome.pids,
                    "placement": outcome.result.info.get("placement"),
                    "trace": outcome.result.info.get("trace")}
@@ -516,3 +517,38 @@ def run_launch(args: argparse.Namespace) -> int:
         print(f"paracoord launch: error: {exc}", file=sys.stderr)
         return 1
     return 0 if outcome.result.status == "optimal" else 3
+
+
+def run_demo(subsystems: int = 6, size: int = 10, agents: int = 2, seed: int = 1) -> int:
+    """``paracoord demo``: a random problem solved by router, coordinator and agent processes.
+
+    Prints the result table and checks the answer against the in-process solve.
+    """
+    import numpy as np
+
+    from coordinator.parametric import solve_parametric
+    from coordinator.transport import InProcessTransport
+    from plants.random_qp import random_problem
+
+    problem = random_problem(subsystems, size, 2 * subsystems, seed)
+    try:
+        outcome = launch(problem, agents, progress=sys.stderr.isatty())
+    except KeyboardInterrupt:
+        print("paracoord demo: interrupted; all processes stopped", file=sys.stderr)
+        return 130
+    except _Terminated:
+        return 143
+    except (LaunchError, ValueError) as exc:
+        print(f"paracoord demo: error: {exc}", file=sys.stderr)
+        return 1
+    print(result_table(outcome, problem))
+    ref = solve_parametric(InProcessTransport(problem), problem.n)
+    res = outcome.result
+    if res.lam is not None and ref.lam is not None and res.status == ref.status:
+        diff = float(np.max(np.abs(np.asarray(res.lam) - ref.lam), initial=0.0))
+        same = res.iterations == ref.iterations and diff <= 1e-9
+        print(f"\nin-process check: {'same' if same else 'DIFFERENT'} rounds "
+              f"({ref.iterations}) and multipliers (max |difference| {diff:.1e})")
+        return 0 if same else 1
+    print(f"\nin-process check: status {ref.status} in-process, {res.status} distributed")
+    return 0 if res.status == ref.status == "optimal" else 1

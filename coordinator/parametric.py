@@ -54,7 +54,7 @@ class ParametricSettings:
         ``1 + max|lambda| + last step length`` (a trust region that grows with success).
     """
 
-    max_iterations: int = 500
+    max_iterations: int = 1000
     region_tol: float = 1e-9
     gradient_tol: float = 1e-10
     armijo: float = 1e-4
@@ -73,6 +73,8 @@ class _Counters:
     coordinator_time_s: float = 0.0
     agent_wall_s: float = 0.0
     newton_steps: int = 0
+    termination: str = ""
+    dual_value: float = float("nan")
     trace: list[dict[str, Any]] = field(default_factory=list)
 
 
@@ -166,6 +168,7 @@ class ParametricCoordinator:
                 )
             if residual <= s.gradient_tol * self._grad_scale:
                 counters.coordinator_time_s += time.perf_counter() - t0
+                counters.termination = "coupling_residual"
                 return lam, pieces
             neg_hess = self.model.negative_hessian(pieces)
             d = newton_direction(neg_hess, grad, s.hessian_reg)
@@ -184,6 +187,7 @@ class ParametricCoordinator:
                 cand_grad = self.model.gradient(pieces, candidate)
                 if np.max(np.abs(cand_grad)) <= s.gradient_tol * self._grad_scale:
                     counters.coordinator_time_s += time.perf_counter() - t0
+                    counters.termination = "exact_newton_step"
                     return candidate, pieces
                 curvature = self.model.curvature(pieces, d)
                 if np.isinf(t_max) and slope > 0 and abs(curvature) <= 1e-9 * abs(slope):
@@ -265,6 +269,7 @@ class ParametricCoordinator:
         try:
             while True:
                 lam, _pieces = self._newton(lam, counters)
+                counters.dual_value = self.model.value(_pieces, lam)
                 reports = self.transport.call(
                     "primal", {name: (lam[self.model.rows[name]],) for name in self.names}
                 )
@@ -308,6 +313,8 @@ class ParametricCoordinator:
             "agent_solves": counters.agent_solves,
             "coordinator_time_s": counters.coordinator_time_s,
             "agent_wall_s": counters.agent_wall_s,
+            "newton_steps": counters.newton_steps,
+            "termination": counters.termination,
             "trace": counters.trace,
         }
         result = SolveResult(
@@ -324,8 +331,7 @@ class ParametricCoordinator:
             for name, rep in reports.items():
                 coupling[self.model.rows[name]] += rep.coupling
             objective = sum(rep.objective for rep in reports.values())
-            pieces, _ = self.model.pieces_at(lam)
-            dual = self.model.value(pieces, lam) if len(pieces) == len(self.names) else np.nan
+            dual = counters.dual_value
             result.x = [reports[name].x for name in self.names]
             result.objective = float(objective)
             result.coupling_residual = float(np.max(np.abs(coupling), initial=0.0))

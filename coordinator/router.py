@@ -122,6 +122,7 @@ def run_router(args: argparse.Namespace) -> int:
                 if args.deployment else None
             print(f"paracoord router: listening on {', '.join(listen)}", flush=True)
             runtime.wait()
+            runtime.exit_deadline()
             if token is not None:
                 token.close()
     except (BusError, ValueError) as exc:

@@ -349,17 +349,19 @@ class CoordinatorService:
 
 def add_coordinator_arguments(parser: Any) -> None:
     """Flags of ``paracoord coordinator``."""
-    from agents.process import add_runtime_arguments
+    from agents.process import add_limit_arguments, add_runtime_arguments
     from protocol.bus.zenoh_bus import add_zenoh_arguments
 
-    parser.add_argument("--deployment", "-d", default="default",
-                        help="Deployment name (default 'default').")
+    parser.add_argument("--deployment", "-d",
+                        default=os.environ.get("PARACOORD_DEPLOYMENT", "default"),
+                        help="Deployment name (default $PARACOORD_DEPLOYMENT or 'default').")
     parser.add_argument("--request-timeout", type=float, default=30.0, metavar="SECONDS",
                         help="Deadline of one request to an agent (default 30 s).")
     parser.add_argument("--retries", type=int, default=3,
                         help="Retries of a request that got no reply (default 3).")
     parser.add_argument("--heartbeat", type=float, default=1.0, metavar="SECONDS",
                         help="Heartbeat period (default 1 s; 0 disables).")
+    add_limit_arguments(parser)
     add_zenoh_arguments(parser)
     add_runtime_arguments(parser)
 
@@ -368,7 +370,12 @@ def run_coordinator(args: Any) -> int:
     """Entry of ``paracoord coordinator`` (returns the exit code)."""
     import sys
 
-    from agents.process import DEFAULT_ENDPOINT, ProcessRuntime, setup_logging
+    from agents.process import (
+        DEFAULT_ENDPOINT,
+        ProcessRuntime,
+        limits_from_args,
+        setup_logging,
+    )
     from protocol.bus.base import BusError
     from protocol.bus.zenoh_bus import ZenohBus, zenoh_options_from_args
 
@@ -380,12 +387,14 @@ def run_coordinator(args: Any) -> int:
         return 2
     try:
         keys.check_name(args.deployment, "deployment")
+        limits = limits_from_args(args)
     except ValueError as exc:
         print(f"paracoord coordinator: error: {exc}", file=sys.stderr)
         return 2
     settings = ServiceSettings(
         policy=RetryPolicy(timeout_s=args.request_timeout, retries=args.retries),
         heartbeat_period_s=args.heartbeat or None,
+        limits=limits,
     )
     options = zenoh_options_from_args(args, default_connect=[DEFAULT_ENDPOINT])
     try:
@@ -394,6 +403,7 @@ def run_coordinator(args: Any) -> int:
                   f"{options.describe()}", flush=True)
             reason = runtime.wait()
             log.info("coordinator stopping: %s", reason)
+            runtime.exit_deadline()
     except BusError as exc:
         print(f"paracoord coordinator: error: {exc}", file=sys.stderr)
         return 1

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -221,7 +222,9 @@ def register(subparsers: Any) -> None:
     what.add_argument("--update", metavar="JSON", default=None,
                       help='Update file: {"updates": {"s0": {"f": [...]}}, "n": [...]}.')
     what.add_argument("--status", action="store_true", help="Print the coordinator's status.")
-    p.add_argument("--deployment", "-d", default="default", help="Deployment name.")
+    p.add_argument("--deployment", "-d",
+                   default=os.environ.get("PARACOORD_DEPLOYMENT", "default"),
+                   help="Deployment name (default $PARACOORD_DEPLOYMENT or 'default').")
     p.add_argument("--agents", type=int, default=None, help="Wait for this many agent ids.")
     p.add_argument("--discover-timeout", type=float, default=30.0, metavar="SECONDS",
                    help="How long the coordinator waits for agents (default 30 s).")

@@ -9,7 +9,7 @@ interface:
 * :class:`InProcessTransport` - agents are objects in this process (the
   reference for every other transport);
 * :class:`ProcessPoolTransport` - agents live in worker processes of a pool;
-* ``service.bus_transport.BusTransport`` - agents are processes on a Zenoh bus.
+* ``coordinator.bus_transport.BusTransport`` - agents are processes on a Zenoh bus.
 
 Methods an agent serves (the ``method`` argument of :meth:`AgentTransport.call`):
 

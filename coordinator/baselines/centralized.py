@@ -33,6 +33,9 @@ from protocol.problem import CoupledProblem
 SOLVERS = ("piqp", "proxsuite", "clarabel")
 # ProxQP and Clarabel expect large finite numbers rather than infinities.
 _BIG = 1e20
+_PROXQP_EPS_INF = 1e-6
+_PROXQP_RETRY = True
+_PROXQP_PIS = True
 
 
 @dataclass(frozen=True)
@@ -285,7 +288,7 @@ def _solve_piqp(qp: StackedQP, tol: float, max_iter: int) -> _Raw:
 
 def _solve_proxsuite(qp: StackedQP, tol: float, max_iter: int) -> _Raw:
     raw = _proxsuite_once(qp, tol, max_iter, precondition=True)
-    if raw.status in ("infeasible", "unbounded"):
+    if raw.status in ("infeasible", "unbounded") and _PROXQP_RETRY:
         # ProxQP's Ruiz preconditioner can trigger a spurious infeasibility
         # verdict in the first iteration (seen on PSD Hessians); an oracle must
         # not report that, so confirm on the unscaled problem.
@@ -317,10 +320,13 @@ def _proxsuite_once(qp: StackedQP, tol: float, max_iter: int, precondition: bool
     s.check_duality_gap = True
     s.eps_duality_gap_abs = tol
     s.eps_duality_gap_rel = 0.0
-    # The default infeasibility tolerances (1e-4) give false verdicts on
-    # degenerate feasible problems; an oracle needs them as tight as tol.
-    s.eps_primal_inf = max(tol, 1e-12)
-    s.eps_dual_inf = max(tol, 1e-12)
+    s.eps_primal_inf = _PROXQP_EPS_INF
+    s.eps_dual_inf = _PROXQP_EPS_INF
+    # ProxQP's infeasibility test gives false verdicts on degenerate feasible
+    # problems.  With this setting it then minimizes the constraint violation
+    # instead and reports SOLVED_CLOSEST_PRIMAL_FEASIBLE; the violation of
+    # that point tells a true verdict from a false one.
+    s.primal_infeasibility_solving = _PROXQP_PIS
     s.max_iter = max_iter
     s.verbose = False
     s.compute_timings = True
@@ -338,15 +344,18 @@ def _proxsuite_once(qp: StackedQP, tol: float, max_iter: int, precondition: bool
     mapping = {
         out.PROXQP_SOLVED: "optimal",
         out.PROXQP_PRIMAL_INFEASIBLE: "infeasible",
-        out.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE: "infeasible",
         out.PROXQP_DUAL_INFEASIBLE: "unbounded",
         out.PROXQP_MAX_ITER_REACHED: "max_iterations",
     }
+    x = np.array(res.x)
+    status = mapping.get(res.info.status, "error")
+    if res.info.status == out.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE:
+        status = "optimal" if _violation(qp, x) <= _feasibility_tol(qp, tol) else "infeasible"
     z = np.array(res.z)
     return _Raw(
-        status=mapping.get(res.info.status, "error"),
+        status=status,
         raw_status=str(getattr(res.info.status, "name", res.info.status)),
-        x=np.array(res.x),
+        x=x,
         y_eq=np.array(res.y) if n_eq else np.zeros(0),
         z_ineq=z[: qp.G.shape[0]] if n_in else np.zeros(0),
         iterations=int(res.info.iter),
@@ -354,6 +363,23 @@ def _proxsuite_once(qp: StackedQP, tol: float, max_iter: int, precondition: bool
         solver_time_s=float(res.info.run_time) * 1e-6,
         wall_s=wall,
     )
+
+
+def _violation(qp: StackedQP, x: np.ndarray) -> float:
+    """Largest violation of any constraint of ``qp`` at ``x``."""
+    parts = [
+        np.abs(qp.A_eq @ x - qp.b_eq),
+        np.maximum(qp.G @ x - qp.h, 0.0),
+        np.maximum(qp.lb - x, 0.0),
+        np.maximum(x - qp.ub, 0.0),
+    ]
+    return float(max((np.max(p, initial=0.0) for p in parts), default=0.0))
+
+
+def _feasibility_tol(qp: StackedQP, tol: float) -> float:
+    finite = [qp.b_eq, qp.h, qp.lb[np.isfinite(qp.lb)], qp.ub[np.isfinite(qp.ub)]]
+    scale = max((float(np.max(np.abs(v), initial=0.0)) for v in finite), default=0.0)
+    return max(1e-6, 1e3 * tol) * (1.0 + scale)
 
 
 def _solve_clarabel(qp: StackedQP, tol: float, max_iter: int) -> _Raw:

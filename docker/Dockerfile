@@ -1,0 +1,27 @@
+# syntax=docker/dockerfile:1
+# paracoord: one image for the router, the coordinator, the agents and the client.
+# Build from the repository root:  docker build -f docker/Dockerfile -t paracoord:latest .
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+# Install the package exactly as the README does: `pip install .` from a checkout.
+WORKDIR /src
+COPY . /src
+RUN pip install . && rm -rf /src/build
+
+# Zenoh configurations (TLS endpoints templated inside, see docker/tls/README.md).
+COPY docker/zenoh-router.json5 docker/zenoh-client.json5 /etc/paracoord/
+
+RUN useradd --create-home --uid 10001 paracoord
+USER paracoord
+WORKDIR /home/paracoord
+
+# Zenoh router port (tcp), and the TLS port used when TLS is enabled.
+EXPOSE 7447 7448
+
+ENTRYPOINT ["paracoord"]
+CMD ["--help"]

@@ -1,0 +1,484 @@
+"""The bus interface: bytes in, bytes out, deadlines enforced, no numerics.
+
+Three patterns, served by every implementation
+(:class:`~protocol.bus.inprocess.InProcessBus`, :class:`~protocol.bus.zenoh_bus.ZenohBus`,
+and wrappers such as :class:`~protocol.bus.faults.FaultyBus`):
+
+request/reply
+    :meth:`Bus.serve` runs ``handler(payload) -> reply`` on worker threads (never on
+    the transport's own threads); :meth:`Bus.request` / :meth:`Bus.request_async`
+    send one request and wait at most ``timeout`` seconds for the first reply.
+    A request that gets no reply raises :class:`BusTimeoutError` (also when nobody
+    serves the key: some transports cannot tell the two apart). Retrying is
+    the caller's business, with the *same* request id inside the payload, so
+    that servers can answer a repeat from :class:`ReplyCache`.
+publish/subscribe
+    :meth:`Bus.publish` / :meth:`Bus.subscribe`; :class:`PeriodicPublisher`
+    publishes at a fixed rate and :class:`LatestValue` keeps the newest sample
+    per key with its age, for staleness checks of periodic data (references,
+    set-points, plant states, heartbeats).
+liveliness
+    :meth:`Bus.declare_alive` holds a token while the declaring process (or
+    bus) lives; :meth:`Bus.alive` lists the live tokens under a prefix and
+    :meth:`Bus.watch_alive` reports appearances and disappearances.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import queue
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections import OrderedDict
+from collections.abc import Callable
+from concurrent.futures import Future
+from typing import Any
+
+__all__ = [
+    "Bus",
+    "BusError",
+    "BusTimeoutError",
+    "Declaration",
+    "LatestValue",
+    "PendingReply",
+    "PeriodicPublisher",
+    "RemoteError",
+    "ReplyCache",
+    "WorkerPool",
+]
+
+log = logging.getLogger("paracoord.bus")
+
+Handler = Callable[[bytes], bytes]
+SampleCallback = Callable[[str, bytes], None]
+AliveCallback = Callable[[str, bool], None]
+
+
+class BusError(RuntimeError):
+    """A bus operation failed (connection, session closed, remote failure)."""
+
+
+class BusTimeoutError(BusError):
+    """No reply arrived within the deadline (or no server answers the key)."""
+
+
+class RemoteError(BusError):
+    """The server's handler raised instead of replying."""
+
+
+class Declaration:
+    """Handle of something declared on a bus; :meth:`close` undeclares it (idempotent)."""
+
+    def __init__(self, close: Callable[[], None] | None = None) -> None:
+        self._close = close
+        self._lock = threading.Lock()
+
+    def close(self) -> None:
+        with self._lock:
+            fn, self._close = self._close, None
+        if fn is not None:
+            fn()
+
+    def __enter__(self) -> Declaration:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class PendingReply(ABC):
+    """A request in flight."""
+
+    @abstractmethod
+    def result(self) -> bytes:
+        """Wait for the reply.
+
+        Raises
+        ------
+        BusTimeoutError
+            If no reply arrived within the request's timeout.
+        RemoteError
+            If the server's handler failed.
+        """
+
+
+class FuturePending(PendingReply):
+    """:class:`PendingReply` backed by a :class:`concurrent.futures.Future` and a deadline."""
+
+    def __init__(self, future: Future, deadline: float, key: str) -> None:
+        self._future = future
+        self._deadline = deadline
+        self._key = key
+
+    def result(self) -> bytes:
+        while True:
+            remaining = self._deadline - time.monotonic()
+            if remaining <= 0:
+                if self._future.done():
+                    break
+                raise BusTimeoutError(f"no reply from {self._key!r} within the timeout")
+            try:
+                return self._future.result(timeout=min(remaining, 0.2))
+            except TimeoutError:
+                continue
+        return self._future.result(timeout=0)
+
+
+class ImmediateFailure(PendingReply):
+    """A request that failed before it was sent."""
+
+    def __init__(self, error: BusError) -> None:
+        self._error = error
+
+    def result(self) -> bytes:
+        raise self._error
+
+
+class Bus(ABC):
+    """Abstract bus: request/reply, publish/subscribe and liveliness over byte payloads."""
+
+    # -- request/reply ----------------------------------------------------------
+
+    @abstractmethod
+    def serve(self, key: str, handler: Handler, workers: int = 1) -> Declaration:
+        """Answer requests on ``key`` with ``handler(payload) -> reply``.
+
+        Parameters
+        ----------
+        key : str
+            Concrete key expression.
+        handler : callable
+            Runs on one of ``workers`` threads owned by the bus; requests on one
+            key are handled in arrival order when ``workers == 1``. An exception
+            becomes a :class:`RemoteError` at the requester.
+        workers : int
+            Worker threads for this key.
+        """
+
+    @abstractmethod
+    def request_async(self, key: str, payload: bytes, timeout: float) -> PendingReply:
+        """Send a request without waiting; :meth:`PendingReply.result` waits."""
+
+    def request(self, key: str, payload: bytes, timeout: float) -> bytes:
+        """Send a request and wait at most ``timeout`` seconds for the reply."""
+        return self.request_async(key, payload, timeout).result()
+
+    # -- publish/subscribe --------------------------------------------------------
+
+    @abstractmethod
+    def publish(self, key: str, payload: bytes) -> None:
+        """Publish one sample on ``key`` (fire and forget)."""
+
+    @abstractmethod
+    def subscribe(self, key: str, callback: SampleCallback) -> Declaration:
+        """Call ``callback(key, payload)`` for every sample matching ``key`` (wildcards allowed).
+
+        Callbacks run on bus threads and must return quickly.
+        """
+
+    # -- liveliness ---------------------------------------------------------------
+
+    @abstractmethod
+    def declare_alive(self, key: str) -> Declaration:
+        """Declare a liveliness token on ``key`` until the declaration is closed."""
+
+    @abstractmethod
+    def alive(self, prefix: str, timeout: float = 1.0) -> set[str]:
+        """Keys of the live tokens equal to ``prefix`` or under ``prefix/``."""
+
+    @abstractmethod
+    def watch_alive(self, prefix: str, callback: AliveCallback) -> Declaration:
+        """Call ``callback(key, alive)`` when a token under ``prefix`` appears or vanishes.
+
+        Tokens already alive are reported once at declaration.
+        """
+
+    # -- lifetime -------------------------------------------------------------------
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Undeclare everything and release the connection (idempotent)."""
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _safe_call(fn: Callable[..., Any], *args: Any) -> None:
+    try:
+        fn(*args)
+    except Exception:  # a user callback must never kill a bus thread
+        log.exception("bus callback failed")
+
+
+class WorkerPool:
+    """Worker threads that process queued items; unprocessed items are discarded on close.
+
+    Parameters
+    ----------
+    name : str
+        Thread name prefix.
+    workers : int
+        Number of threads.
+    run : callable
+        ``run(item)`` for every submitted item.
+    discard : callable, optional
+        ``discard(item)`` for items still queued at :meth:`close` (e.g. drop a query).
+    """
+
+    _STOP = object()
+
+    def __init__(self, name: str, workers: int, run: Callable[[Any], None],
+                 discard: Callable[[Any], None] | None = None) -> None:
+        self._queue: queue.Queue = queue.Queue()
+        self._run = run
+        self._discard = discard
+        self._closed = False
+        self._lock = threading.Lock()
+        self._threads = [
+            threading.Thread(target=self._loop, name=f"{name}-{i}", daemon=True)
+            for i in range(max(1, workers))
+        ]
+        for t in self._threads:
+            t.start()
+
+    def submit(self, item: Any) -> None:
+        with self._lock:
+            if not self._closed:
+                self._queue.put(item)
+                return
+        if self._discard is not None:
+            _safe_call(self._discard, item)
+
+    def _loop(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is self._STOP:
+                return
+            _safe_call(self._run, item)
+
+    def close(self, timeout: float = 5.0) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        leftovers = []
+        while True:
+            try:
+                leftovers.append(self._queue.get_nowait())
+            except queue.Empty:
+                break
+        for _ in self._threads:
+            self._queue.put(self._STOP)
+        for item in leftovers:
+            if item is not self._STOP and self._discard is not None:
+                _safe_call(self._discard, item)
+        current = threading.current_thread()
+        deadline = time.monotonic() + timeout
+        for t in self._threads:
+            if t is not current:
+                t.join(max(0.0, deadline - time.monotonic()))
+
+
+class ReplyCache:
+    """Idempotency by request id: recent replies, and in-flight requests waited for.
+
+    ``run(request_id, compute)`` returns the cached reply of a repeated id; a
+    repeat that arrives while the first is still being computed waits for it
+    instead of computing again.
+
+    Parameters
+    ----------
+    capacity : int
+        Replies remembered (least recently used are forgotten first).
+    """
+
+    def __init__(self, capacity: int = 256) -> None:
+        self.capacity = capacity
+        self._done: OrderedDict[str, bytes] = OrderedDict()
+        self._inflight: dict[str, threading.Event] = {}
+        self._lock = threading.Lock()
+        self.hits = 0
+
+    def run(self, request_id: str, compute: Callable[[], bytes]) -> bytes:
+        while True:
+            with self._lock:
+                if request_id in self._done:
+                    self._done.move_to_end(request_id)
+                    self.hits += 1
+                    return self._done[request_id]
+                event = self._inflight.get(request_id)
+                if event is None:
+                    event = threading.Event()
+                    self._inflight[request_id] = event
+                    break
+            event.wait()
+            # The owner finished (stored its reply) or failed (nothing stored): look again.
+            with self._lock:
+                if request_id not in self._done and request_id not in self._inflight:
+                    # the owner raised; compute ourselves
+                    self._inflight[request_id] = event = threading.Event()
+                    break
+        reply: bytes | None = None
+        try:
+            reply = compute()
+            return reply
+        finally:
+            with self._lock:
+                if reply is not None:
+                    self._done[request_id] = reply
+                    while len(self._done) > self.capacity:
+                        self._done.popitem(last=False)
+                self._inflight.pop(request_id, None)
+            event.set()
+
+    def clear(self) -> None:
+        with self._lock:
+            self._done.clear()
+
+
+class PeriodicPublisher:
+    """Publish ``produce()`` on ``key`` every ``period_s`` seconds from a background thread.
+
+    Parameters
+    ----------
+    bus : Bus
+        Bus to publish on.
+    key : str
+        Topic.
+    period_s : float
+        Publication period.
+    produce : callable
+        Returns the payload (bytes) of the next sample; an exception skips one sample.
+    """
+
+    def __init__(self, bus: Bus, key: str, period_s: float, produce: Callable[[], bytes]) -> None:
+        if period_s <= 0:
+            raise ValueError("period_s must be positive")
+        self.bus = bus
+        self.key = key
+        self.period_s = period_s
+        self._produce = produce
+        self._stop = threading.Event()
+        self.published = 0
+        self._thread = threading.Thread(target=self._loop, name=f"pub-{key}", daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        next_time = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self.bus.publish(self.key, self._produce())
+                self.published += 1
+            except Exception as exc:  # a closed bus or a failing producer
+                log.debug("periodic publish on %s failed: %s", self.key, exc)
+            next_time += self.period_s
+            delay = next_time - time.monotonic()
+            if delay < 0:  # fell behind: do not burst
+                next_time = time.monotonic()
+                delay = 0.0
+            self._stop.wait(delay)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not threading.current_thread():
+            self._thread.join(5.0)
+
+
+class LatestValue:
+    """Newest sample per key of a subscription, with its age (staleness tracking).
+
+    Parameters
+    ----------
+    bus : Bus
+        Bus to subscribe on.
+    key : str
+        Key expression (wildcards allowed: one entry per concrete key).
+    decode : callable, optional
+        Applied to each payload on arrival; a failing decode drops the sample
+        (counted in :attr:`rejected`).
+    clock : callable, optional
+        Monotonic clock (for tests).
+    """
+
+    def __init__(self, bus: Bus, key: str, decode: Callable[[bytes], Any] | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self._decode = decode
+        self._clock = clock
+        self._values: dict[str, tuple[Any, float, int]] = {}
+        self._cond = threading.Condition()
+        self.rejected = 0
+        self._sub = bus.subscribe(key, self._on_sample)
+
+    def _on_sample(self, key: str, payload: bytes) -> None:
+        try:
+            value = self._decode(payload) if self._decode is not None else payload
+        except Exception:
+            with self._cond:
+                self.rejected += 1
+            return
+        with self._cond:
+            count = self._values.get(key, (None, 0.0, 0))[2] + 1
+            self._values[key] = (value, self._clock(), count)
+            self._cond.notify_all()
+
+    def keys_seen(self) -> list[str]:
+        """Keys seen so far."""
+        with self._cond:
+            return sorted(self._values)
+
+    def get(self, key: str, max_age: float | None = None) -> Any:
+        """Newest value on ``key``; ``None`` if none yet or older than ``max_age`` seconds."""
+        with self._cond:
+            entry = self._values.get(key)
+        if entry is None:
+            return None
+        if max_age is not None and self._clock() - entry[1] > max_age:
+            return None
+        return entry[0]
+
+    def age(self, key: str) -> float | None:
+        """Seconds since the newest sample on ``key`` (``None`` if none yet)."""
+        with self._cond:
+            entry = self._values.get(key)
+        return None if entry is None else self._clock() - entry[1]
+
+    def count(self, key: str) -> int:
+        """Samples received on ``key``."""
+        with self._cond:
+            return self._values.get(key, (None, 0.0, 0))[2]
+
+    def is_stale(self, key: str, max_age: float) -> bool:
+        """True if no sample on ``key`` arrived within the last ``max_age`` seconds."""
+        age = self.age(key)
+        return age is None or age > max_age
+
+    def stale(self, max_age: float) -> list[str]:
+        """Keys whose newest sample is older than ``max_age`` seconds."""
+        now = self._clock()
+        with self._cond:
+            return sorted(k for k, (_v, t, _c) in self._values.items() if now - t > max_age)
+
+    def wait(self, key: str, timeout: float, newer_than: int = 0) -> Any:
+        """Wait until more than ``newer_than`` samples arrived on ``key``; the newest value.
+
+        Raises
+        ------
+        BusTimeoutError
+            If none arrives within ``timeout``.
+        """
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self._values.get(key, (None, 0.0, 0))[2] <= newer_than:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise BusTimeoutError(f"no sample on {key!r} within {timeout:g} s")
+                self._cond.wait(min(remaining, 0.2))
+            return self._values[key][0]
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._sub.close()

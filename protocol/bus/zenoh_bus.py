@@ -1,0 +1,415 @@
+"""The bus on an Eclipse Zenoh session (zenoh-python 1.x).
+
+Rules kept here (see the Zenoh pitfalls in the design notes):
+
+* the session is opened in the process that uses it (never inherited through
+  ``fork``) and closed by :meth:`ZenohBus.close` (or ``with ZenohBus(...)``);
+* every :class:`zenoh.Query` is dropped after its reply (``with query:``),
+  also when the handler fails or the bus closes with queries still queued;
+* handlers run on the bus's own worker threads, never on Zenoh's threads;
+* multicast scouting is off unless asked for, endpoints are explicit;
+* waits are Python-level (interruptible by Ctrl-C), with a deadline of our own
+  on top of Zenoh's query timeout.
+
+Command-line flags follow the zenoh-python examples: ``--mode``,
+``--connect``, ``--listen``, ``--config``, ``--no-multicast-scouting`` (plus
+``--multicast-scouting`` to turn it on, and ``--cfg KEY:VALUE``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import queue
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from protocol.bus.base import (
+    AliveCallback,
+    Bus,
+    BusError,
+    BusTimeoutError,
+    Declaration,
+    Handler,
+    ImmediateFailure,
+    PendingReply,
+    RemoteError,
+    SampleCallback,
+    WorkerPool,
+    _safe_call,
+)
+
+__all__ = ["ZenohBus", "ZenohOptions", "add_zenoh_arguments", "zenoh_options_from_args"]
+
+log = logging.getLogger("paracoord.bus.zenoh")
+
+#: Prefix of error replies sent by our servers (anything else is Zenoh's own, e.g. "Timeout").
+_ERR_PREFIX = b"paracoord-remote-error: "
+#: Extra seconds our own deadline waits beyond Zenoh's query timeout.
+_GRACE_S = 2.0
+
+
+@dataclass
+class ZenohOptions:
+    """How to open a Zenoh session.
+
+    Attributes
+    ----------
+    mode : str
+        ``"client"`` (default: talk through a router), ``"peer"`` or ``"router"``.
+    connect : list of str
+        Endpoints to connect to (e.g. ``tcp/127.0.0.1:7447``).
+    listen : list of str
+        Endpoints to listen on.
+    config_file : str or None
+        A Zenoh JSON5 configuration file, applied first.
+    multicast_scouting : bool
+        Multicast scouting (off by default: explicit endpoints only).
+    cfg : list of str
+        Extra ``KEY:VALUE`` settings (VALUE is JSON5), applied last.
+    """
+
+    mode: str = "client"
+    connect: list[str] = field(default_factory=list)
+    listen: list[str] = field(default_factory=list)
+    config_file: str | None = None
+    multicast_scouting: bool = False
+    cfg: list[str] = field(default_factory=list)
+
+    def to_config(self) -> Any:
+        """The :class:`zenoh.Config` (raises :class:`BusError` with a clear message)."""
+        import zenoh
+
+        try:
+            conf = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
+        except Exception as exc:
+            raise BusError(f"cannot read Zenoh config {self.config_file!r}: {exc}") from exc
+        try:
+            conf.insert_json5("mode", json.dumps(self.mode))
+            if self.connect:
+                conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+            if self.listen:
+                conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+            conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+            for item in self.cfg:
+                key, sep, value = item.partition(":")
+                if not sep:
+                    raise BusError(f"--cfg expects KEY:VALUE, got {item!r}")
+                conf.insert_json5(key, value)
+        except BusError:
+            raise
+        except Exception as exc:
+            raise BusError(f"invalid Zenoh configuration: {exc}") from exc
+        return conf
+
+    def describe(self) -> str:
+        where = ", ".join(self.connect or self.listen) or "no explicit endpoint"
+        return f"{self.mode} ({where})"
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser, default_mode: str = "client",
+                        modes: Sequence[str] = ("peer", "client")) -> None:
+    """Add the zenoh-python examples' connection flags to ``parser``."""
+    group = parser.add_argument_group("zenoh")
+    group.add_argument("--mode", "-m", dest="mode", choices=list(modes), default=default_mode,
+                       help=f"Zenoh session mode (default {default_mode}).")
+    group.add_argument("--connect", "-e", dest="connect", metavar="ENDPOINT", action="append",
+                       default=None, help="Endpoint to connect to, e.g. tcp/127.0.0.1:7447 "
+                       "(repeatable).")
+    group.add_argument("--listen", "-l", dest="listen", metavar="ENDPOINT", action="append",
+                       default=None, help="Endpoint to listen on (repeatable).")
+    group.add_argument("--config", "-c", dest="config", metavar="FILE", default=None,
+                       help="A Zenoh JSON5 configuration file.")
+    group.add_argument("--no-multicast-scouting", dest="multicast_scouting",
+                       action="store_false", default=False,
+                       help="Disable multicast scouting (the default here).")
+    group.add_argument("--multicast-scouting", dest="multicast_scouting", action="store_true",
+                       help="Enable multicast scouting.")
+    group.add_argument("--cfg", dest="cfg", metavar="KEY:VALUE", action="append", default=[],
+                       help="Extra Zenoh setting, VALUE in JSON5, e.g. "
+                       "--cfg='transport/unicast/max_links:2' (repeatable).")
+
+
+def zenoh_options_from_args(args: argparse.Namespace, default_connect: Sequence[str] = ()
+                            ) -> ZenohOptions:
+    """:class:`ZenohOptions` from flags added by :func:`add_zenoh_arguments`.
+
+    ``default_connect`` applies only when neither ``--connect`` nor ``--config`` is given
+    (a configuration file brings its own endpoints).
+    """
+    if args.connect:
+        connect = list(args.connect)
+    else:
+        connect = [] if getattr(args, "config", None) else list(default_connect)
+    return ZenohOptions(
+        mode=args.mode,
+        connect=connect,
+        listen=list(args.listen or []),
+        config_file=args.config,
+        multicast_scouting=bool(args.multicast_scouting),
+        cfg=list(args.cfg or []),
+    )
+
+
+class _ZenohPending(PendingReply):
+    def __init__(self, key: str, timeout: float) -> None:
+        self.key = key
+        self.timeout = timeout
+        self.deadline = time.monotonic() + timeout + _GRACE_S
+        self.replies: queue.Queue = queue.Queue()
+
+    # Called on Zenoh's callback threads: copy out what we need, nothing else.
+    def on_reply(self, reply: Any) -> None:
+        try:
+            ok = reply.ok
+            if ok is not None:
+                self.replies.put(("ok", ok.payload.to_bytes()))
+            else:
+                err = reply.err
+                self.replies.put(("err", err.payload.to_bytes() if err is not None else b""))
+        except Exception as exc:
+            self.replies.put(("err", str(exc).encode()))
+
+    def on_done(self) -> None:
+        self.replies.put(("done", b""))
+
+    def result(self) -> bytes:
+        errors: list[bytes] = []
+        while True:
+            remaining = self.deadline - time.monotonic()
+            if remaining <= 0:
+                raise BusTimeoutError(f"no reply from {self.key!r} within {self.timeout:g} s")
+            try:
+                kind, data = self.replies.get(timeout=min(remaining, 0.2))
+            except queue.Empty:
+                continue
+            if kind == "ok":
+                return data
+            if kind == "err":
+                errors.append(data)
+                continue
+            # done: the query finished without an ok reply
+            remote = [e for e in errors if e.startswith(_ERR_PREFIX)]
+            if remote:
+                raise RemoteError(remote[0][len(_ERR_PREFIX):].decode("utf-8", "replace"))
+            detail = errors[0].decode("utf-8", "replace") if errors else "no reply"
+            raise BusTimeoutError(f"no reply from {self.key!r} ({detail})")
+
+
+class ZenohBus(Bus):
+    """:class:`~protocol.bus.base.Bus` on a Zenoh session.
+
+    Parameters
+    ----------
+    options : ZenohOptions
+        How to open the session (the default connects as a client to nothing:
+        pass ``connect`` endpoints).
+
+    Raises
+    ------
+    BusError
+        If the session cannot be opened (e.g. no router at the endpoints).
+    """
+
+    def __init__(self, options: ZenohOptions | None = None) -> None:
+        import zenoh
+
+        self.options = options or ZenohOptions()
+        self._zenoh = zenoh
+        conf = self.options.to_config()
+        try:
+            self._session = zenoh.open(conf)
+        except Exception as exc:
+            raise BusError(f"cannot open a Zenoh session as {self.options.describe()}: {exc}") \
+                from exc
+        self._lock = threading.Lock()
+        self._closed = False
+        self._decls: list[Declaration] = []
+        self._publishers: dict[str, Any] = {}
+
+    @property
+    def session(self) -> Any:
+        """The underlying :class:`zenoh.Session`."""
+        return self._session
+
+    def _track(self, decl: Declaration) -> Declaration:
+        with self._lock:
+            if self._closed:
+                decl.close()
+                raise BusError("bus is closed")
+            self._decls.append(decl)
+        return decl
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BusError("bus is closed")
+
+    # -- request/reply ------------------------------------------------------------
+
+    def serve(self, key: str, handler: Handler, workers: int = 1) -> Declaration:
+        self._check_open()
+        zenoh = self._zenoh
+        wildcard = "*" in key
+
+        def run(query: Any) -> None:
+            with query:
+                reply_key = str(query.key_expr) if wildcard else key
+                try:
+                    payload = query.payload
+                    data = payload.to_bytes() if payload is not None else b""
+                    out = handler(data)
+                except Exception as exc:
+                    log.warning("handler of %s failed: %s", key, exc)
+                    with contextlib.suppress(Exception):
+                        query.reply_err(_ERR_PREFIX + f"{type(exc).__name__}: {exc}".encode())
+                    return
+                try:
+                    query.reply(reply_key, bytes(out))
+                except Exception as exc:  # the session closed meanwhile
+                    log.debug("reply on %s failed: %s", key, exc)
+
+        def discard(query: Any) -> None:
+            with contextlib.suppress(Exception):
+                query.drop()
+
+        pool = WorkerPool(f"serve-{key}", workers, run, discard)
+        try:
+            queryable = self._session.declare_queryable(
+                key, zenoh.handlers.Callback(pool.submit), complete=True)
+        except Exception as exc:
+            pool.close()
+            raise BusError(f"cannot serve {key!r}: {exc}") from exc
+
+        def close() -> None:
+            with contextlib.suppress(Exception):
+                queryable.undeclare()
+            pool.close()
+
+        return self._track(Declaration(close))
+
+    def request_async(self, key: str, payload: bytes, timeout: float) -> PendingReply:
+        if self._closed:
+            return ImmediateFailure(BusError("bus is closed"))
+        zenoh = self._zenoh
+        pending = _ZenohPending(key, timeout)
+        try:
+            self._session.get(
+                key,
+                zenoh.handlers.Callback(pending.on_reply, pending.on_done),
+                payload=bytes(payload),
+                timeout=float(timeout),
+                consolidation=zenoh.ConsolidationMode.NONE,
+            )
+        except Exception as exc:
+            return ImmediateFailure(BusError(f"cannot send a request to {key!r}: {exc}"))
+        return pending
+
+    # -- publish/subscribe ------------------------------------------------------------
+
+    def publish(self, key: str, payload: bytes) -> None:
+        self._check_open()
+        with self._lock:
+            pub = self._publishers.get(key)
+            if pub is None:
+                pub = self._session.declare_publisher(key)
+                self._publishers[key] = pub
+        try:
+            pub.put(bytes(payload))
+        except Exception as exc:
+            raise BusError(f"cannot publish on {key!r}: {exc}") from exc
+
+    def subscribe(self, key: str, callback: SampleCallback) -> Declaration:
+        self._check_open()
+
+        def on_sample(sample: Any) -> None:
+            _safe_call(callback, str(sample.key_expr), sample.payload.to_bytes())
+
+        try:
+            sub = self._session.declare_subscriber(key, self._zenoh.handlers.Callback(on_sample))
+        except Exception as exc:
+            raise BusError(f"cannot subscribe to {key!r}: {exc}") from exc
+
+        def close() -> None:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+
+        return self._track(Declaration(close))
+
+    # -- liveliness ---------------------------------------------------------------------
+
+    def declare_alive(self, key: str) -> Declaration:
+        self._check_open()
+        try:
+            token = self._session.liveliness().declare_token(key)
+        except Exception as exc:
+            raise BusError(f"cannot declare liveliness token {key!r}: {exc}") from exc
+
+        def close() -> None:
+            with contextlib.suppress(Exception):
+                token.undeclare()
+
+        return self._track(Declaration(close))
+
+    def alive(self, prefix: str, timeout: float = 1.0) -> set[str]:
+        self._check_open()
+        found: set[str] = set()
+        done = threading.Event()
+
+        def on_reply(reply: Any) -> None:
+            ok = reply.ok
+            if ok is not None:
+                found.add(str(ok.key_expr))
+
+        expr = prefix.rstrip("/") + "/**"
+        try:
+            self._session.liveliness().get(
+                expr, self._zenoh.handlers.Callback(on_reply, done.set), timeout=float(timeout))
+        except Exception as exc:
+            raise BusError(f"liveliness query {expr!r} failed: {exc}") from exc
+        deadline = time.monotonic() + timeout + _GRACE_S
+        while not done.wait(0.1):
+            if time.monotonic() > deadline:
+                break
+        return set(found)
+
+    def watch_alive(self, prefix: str, callback: AliveCallback) -> Declaration:
+        self._check_open()
+        zenoh = self._zenoh
+
+        def on_sample(sample: Any) -> None:
+            _safe_call(callback, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        expr = prefix.rstrip("/") + "/**"
+        try:
+            sub = self._session.liveliness().declare_subscriber(
+                expr, zenoh.handlers.Callback(on_sample), history=True)
+        except Exception as exc:
+            raise BusError(f"cannot watch liveliness {expr!r}: {exc}") from exc
+
+        def close() -> None:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+
+        return self._track(Declaration(close))
+
+    # -- lifetime -------------------------------------------------------------------------
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            decls, self._decls = self._decls, []
+            pubs, self._publishers = list(self._publishers.values()), {}
+        for decl in reversed(decls):
+            decl.close()
+        for pub in pubs:
+            with contextlib.suppress(Exception):
+                pub.undeclare()
+        with contextlib.suppress(Exception):
+            self._session.close()

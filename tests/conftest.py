@@ -1,0 +1,19 @@
+"""Shared test settings: hypothesis profiles (CI is a shared 2-core machine)."""
+
+from __future__ import annotations
+
+import os
+
+from hypothesis import HealthCheck, Phase, settings
+
+settings.register_profile(
+    "ci",
+    max_examples=int(os.environ.get("PARACOORD_HYPOTHESIS_EXAMPLES", "25")),
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+    derandomize=True,
+    print_blob=True,
+    # Shrinking random QPs can take minutes; the failing example is printed unshrunk.
+    phases=(Phase.explicit, Phase.reuse, Phase.generate),
+)
+settings.load_profile("ci")

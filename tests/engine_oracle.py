@@ -1,0 +1,56 @@
+"""Compare a paracoord result with an independent centralized solver (the test oracle)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from coordinator.baselines.centralized import solve_centralized
+from coordinator.result import SolveResult
+from protocol.problem import CoupledProblem, as_dense
+
+# Kinds whose optimal x is unique (strictly convex locally): x is compared too.
+UNIQUE_X_KINDS = ("generic", "licq", "weakly_active", "redundant", "equality")
+
+
+def oracle(problem: CoupledProblem) -> SolveResult:
+    """proxsuite at tight tolerance, cross-checked against PIQP on the objective.
+
+    proxsuite (augmented Lagrangian) is the x oracle: on degenerate instances
+    (weakly active constraints) the interior-point solvers stop with x errors
+    around 1e-5 although their objective is accurate to 1e-10.
+    """
+    reference = solve_centralized(problem, solver="proxsuite", tol=1e-11)
+    piqp = solve_centralized(problem, solver="piqp", tol=1e-10)
+    assert piqp.status == reference.status, (piqp.status, reference.status)
+    if reference.status == "optimal":
+        assert abs(piqp.objective - reference.objective) <= 1e-7 * (1 + abs(piqp.objective))
+    return reference
+
+
+def max_local_violation(problem: CoupledProblem, xs: list[np.ndarray]) -> float:
+    """Largest violation of any local constraint (bounds, equalities, inequalities)."""
+    worst = 0.0
+    for s, x in zip(problem.subproblems, xs, strict=True):
+        worst = max(worst, float(np.max(np.maximum(s.lb - x, 0.0), initial=0.0)))
+        worst = max(worst, float(np.max(np.maximum(x - s.ub, 0.0), initial=0.0)))
+        if s.n_ineq:
+            worst = max(worst, float(np.max(as_dense(s.A) @ x - s.b, initial=0.0)))
+        if s.n_eq:
+            worst = max(worst, float(np.max(np.abs(as_dense(s.Aeq) @ x - s.beq), initial=0.0)))
+    return worst
+
+
+def assert_matches(result: SolveResult, reference: SolveResult, compare_x: bool) -> None:
+    """The engine's acceptance criteria: 1e-6 relative objective, 1e-5 scaled x."""
+    assert result.status == "optimal", result.message
+    assert reference.status == "optimal"
+    scale = 1.0 + abs(reference.objective)
+    assert abs(result.objective - reference.objective) <= 1e-6 * scale, (
+        result.objective,
+        reference.objective,
+    )
+    assert result.coupling_residual <= 1e-6
+    if compare_x:
+        for mine, theirs in zip(result.x, reference.x, strict=True):
+            x_scale = 1.0 + float(np.max(np.abs(theirs), initial=0.0))
+            assert float(np.max(np.abs(mine - theirs), initial=0.0)) <= 1e-5 * x_scale

@@ -1,0 +1,241 @@
+"""InProcessBus and ZenohBus (on loopback) behave the same: request/reply, pub/sub, liveliness."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from protocol.bus import (
+    BusError,
+    BusTimeoutError,
+    InProcessBus,
+    LatestValue,
+    PeriodicPublisher,
+    RemoteError,
+    ReplyCache,
+)
+from tests.bus_helpers import unique
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@pytest.fixture(scope="module")
+def router():
+    from coordinator.router import EmbeddedRouter
+
+    with EmbeddedRouter() as r:
+        yield r
+
+
+@pytest.fixture(params=["inprocess", "zenoh"])
+def buses(request):
+    """Two sessions on one network: (server side, client side)."""
+    if request.param == "inprocess":
+        a = InProcessBus()
+        b = a.session()
+    else:
+        from protocol.bus.zenoh_bus import ZenohBus, ZenohOptions
+
+        endpoint = request.getfixturevalue("router").endpoint
+        a = ZenohBus(ZenohOptions(mode="client", connect=[endpoint]))
+        b = ZenohBus(ZenohOptions(mode="client", connect=[endpoint]))
+    try:
+        yield a, b
+    finally:
+        b.close()
+        a.close()
+
+
+def _wait(predicate, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+def _serve_ready(server, client, key, handler, workers=1):
+    decl = server.serve(key, handler, workers)
+    # A fresh queryable may need a moment to be routed: retry the first request.
+    assert _wait(lambda: _try(client, key)), "server never became reachable"
+    return decl
+
+
+def _try(client, key):
+    try:
+        client.request(key, b"ping", 1.0)
+        return True
+    except BusTimeoutError:
+        return False
+
+
+def test_request_reply(buses):
+    server, client = buses
+    key = f"paracoord/{unique()}/agent/a/solve"
+    _serve_ready(server, client, key, lambda p: p.upper() + b"!")
+    assert client.request(key, b"abc", 5.0) == b"ABC!"
+    big = bytes(range(256)) * 4000  # ~1 MB both ways
+    assert client.request(key, big, 10.0) == big.upper() + b"!"
+    pending = [client.request_async(key, f"m{i}".encode(), 5.0) for i in range(20)]
+    assert [p.result() for p in pending] == [f"M{i}!".encode() for i in range(20)]
+
+
+def test_no_server_is_a_fast_timeout(buses):
+    _server, client = buses
+    t0 = time.monotonic()
+    with pytest.raises(BusTimeoutError):
+        client.request(f"paracoord/{unique()}/agent/none/solve", b"x", 3.0)
+    assert time.monotonic() - t0 < 3.0 + 2.5
+
+
+def test_slow_server_times_out(buses):
+    server, client = buses
+    key = f"paracoord/{unique()}/slow"
+    release = threading.Event()
+
+    def handler(p):
+        if p != b"ping":
+            release.wait(5.0)
+        return p
+
+    _serve_ready(server, client, key, handler)
+    t0 = time.monotonic()
+    with pytest.raises(BusTimeoutError):
+        client.request(key, b"slow", 0.3)
+    assert time.monotonic() - t0 < 3.0
+    release.set()
+
+
+def test_handler_error_is_remote_error(buses):
+    server, client = buses
+    key = f"paracoord/{unique()}/err"
+
+    def handler(p):
+        if p == b"ping":
+            return b"pong"
+        raise ValueError("bad input")
+
+    _serve_ready(server, client, key, handler)
+    with pytest.raises(RemoteError, match="bad input"):
+        client.request(key, b"x", 5.0)
+    assert client.request(key, b"ping", 5.0) == b"pong"  # server still serves
+
+
+def test_publish_subscribe(buses):
+    server, client = buses
+    base = f"paracoord/{unique()}/topic"
+    got: list[tuple[str, bytes]] = []
+    lock = threading.Lock()
+
+    def on(key, payload):
+        with lock:
+            got.append((key, payload))
+
+    sub = client.subscribe(f"{base}/*/state", on)
+    time.sleep(0.3)  # let the subscription propagate
+    for i in range(5):
+        server.publish(f"{base}/uav{i % 2}/state", f"s{i}".encode())
+    server.publish(f"{base}/uav0/other", b"ignored")
+    assert _wait(lambda: len(got) >= 5)
+    time.sleep(0.1)
+    with lock:
+        assert sorted(got) == sorted((f"{base}/uav{i % 2}/state", f"s{i}".encode())
+                                     for i in range(5))
+    sub.close()
+
+
+def test_liveliness(buses):
+    server, client = buses
+    prefix = f"paracoord/{unique()}/alive/agent"
+    events: list[tuple[str, bool]] = []
+    watch = client.watch_alive(prefix, lambda k, alive: events.append((k, alive)))
+    t1 = server.declare_alive(f"{prefix}/a0")
+    t2 = server.declare_alive(f"{prefix}/a1")
+    assert _wait(lambda: client.alive(prefix, 0.5) == {f"{prefix}/a0", f"{prefix}/a1"})
+    assert _wait(lambda: {(f"{prefix}/a0", True), (f"{prefix}/a1", True)} <= set(events))
+    t1.close()
+    assert _wait(lambda: client.alive(prefix, 0.5) == {f"{prefix}/a1"})
+    assert _wait(lambda: (f"{prefix}/a0", False) in events)
+    t2.close()
+    assert _wait(lambda: client.alive(prefix, 0.5) == set())
+    watch.close()
+
+
+def test_tokens_vanish_with_their_session(buses):
+    server, client = buses
+    prefix = f"paracoord/{unique()}/alive"
+    server.declare_alive(f"{prefix}/x")
+    assert _wait(lambda: client.alive(prefix, 0.5) == {f"{prefix}/x"})
+    server.close()
+    assert _wait(lambda: client.alive(prefix, 0.5) == set())
+    with pytest.raises(BusError):
+        server.publish(f"{prefix}/y", b"1")
+
+
+def test_latest_value_tracks_staleness(buses):
+    server, client = buses
+    key = f"paracoord/{unique()}/topic/ref/setpoint"
+    latest = LatestValue(client, key, decode=lambda b: int(b))
+    time.sleep(0.3)
+    counter = iter(range(10_000))
+    pub = PeriodicPublisher(server, key, 0.02, lambda: str(next(counter)).encode())
+    try:
+        latest.wait(key, 5.0, newer_than=3)
+        assert latest.count(key) >= 4
+        assert not latest.is_stale(key, 0.5)
+        assert latest.get(key, max_age=0.5) is not None
+    finally:
+        pub.close()
+    assert _wait(lambda: latest.is_stale(key, 0.2), 3.0)
+    assert latest.get(key, max_age=0.2) is None
+    assert latest.get(key) is not None  # still the newest value
+    assert latest.stale(0.2) == [key]
+    assert latest.is_stale("paracoord/never/seen", 10.0)
+    latest.close()
+
+
+def test_latest_value_rejects_bad_samples():
+    bus = InProcessBus()
+    latest = LatestValue(bus, "t/*", decode=int)
+    bus.publish("t/a", b"x")
+    bus.publish("t/a", b"7")
+    assert latest.get("t/a") == 7 and latest.rejected == 1
+    bus.close()
+
+
+def test_reply_cache_runs_once_per_request_id():
+    cache = ReplyCache(capacity=2)
+    calls = []
+    gate = threading.Event()
+
+    def compute():
+        calls.append(1)
+        gate.wait(2.0)
+        return b"r"
+
+    threads = [threading.Thread(target=lambda: cache.run("id1", compute)) for _ in range(5)]
+    for t in threads:
+        t.start()
+    time.sleep(0.2)
+    gate.set()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1 and cache.hits == 4
+    assert cache.run("id1", lambda: b"other") == b"r"
+    cache.run("id2", lambda: b"2")
+    cache.run("id3", lambda: b"3")
+    assert cache.run("id1", lambda: b"new") == b"new"  # evicted (capacity 2)
+
+
+def test_reply_cache_retries_after_a_failed_owner():
+    cache = ReplyCache()
+
+    def boom():
+        raise RuntimeError("x")
+
+    with pytest.raises(RuntimeError):
+        cache.run("a", boom)
+    assert cache.run("a", lambda: b"ok") == b"ok"

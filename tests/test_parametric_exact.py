@@ -1,0 +1,107 @@
+"""Parametric coordination is exact: property tests and fixed regression cases against PIQP."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from coordinator.parametric import solve_parametric
+from coordinator.transport import InProcessTransport
+from plants.random_qp import FEASIBLE_KINDS, random_problem
+from tests.engine_oracle import UNIQUE_X_KINDS, assert_matches, max_local_violation, oracle
+
+pytestmark = pytest.mark.timeout(600)
+
+
+def _solve(problem):
+    with InProcessTransport(problem) as transport:
+        return solve_parametric(transport, problem.n)
+
+
+@given(
+    subsystems=st.integers(2, 8),
+    size=st.integers(5, 30),
+    coupling=st.integers(1, 20),
+    seed=st.integers(0, 10_000),
+    kind=st.sampled_from(FEASIBLE_KINDS),
+)
+def test_parametric_matches_centralized(subsystems, size, coupling, seed, kind):
+    problem = random_problem(subsystems, size, coupling, seed=seed, kind=kind)
+    reference = oracle(problem)
+    result = _solve(problem)
+    assert_matches(result, reference, compare_x=kind in UNIQUE_X_KINDS)
+    assert max_local_violation(problem, result.x) <= 1e-7
+    cert = result.info["certificate"]
+    assert abs(cert["duality_gap"]) <= 1e-6 * (1 + abs(reference.objective))
+
+
+@pytest.mark.parametrize(
+    ("subsystems", "size", "coupling", "kind", "seed"),
+    [
+        (2, 5, 1, "generic", 0),
+        (2, 200, 1, "generic", 1),
+        (50, 5, 100, "generic", 2),
+        (10, 60, 100, "licq", 3),
+        (20, 30, 40, "weakly_active", 4),
+        (8, 40, 30, "redundant", 5),
+        (8, 40, 30, "equality", 6),
+        (6, 30, 10, "psd", 7),
+        (6, 30, 10, "zero_hessian", 8),
+        (12, 25, 30, "mixed", 9),
+    ],
+)
+def test_fixed_regression_cases(subsystems, size, coupling, kind, seed):
+    problem = random_problem(subsystems, size, coupling, seed=seed, kind=kind)
+    reference = oracle(problem)
+    result = _solve(problem)
+    assert_matches(result, reference, compare_x=kind in UNIQUE_X_KINDS)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("subsystems", "size", "coupling"), [(50, 200, 100), (50, 40, 100)])
+def test_large_cases(subsystems, size, coupling):
+    problem = random_problem(subsystems, size, coupling, seed=11, kind="generic")
+    result = _solve(problem)
+    assert_matches(result, oracle(problem), compare_x=True)
+
+
+@pytest.mark.parametrize("kind", ["infeasible_local", "infeasible_coupling"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_infeasible_problems_are_reported(kind, seed):
+    problem = random_problem(4, 10, 5, seed=seed, kind=kind)
+    assert oracle(problem).status == "infeasible"
+    result = _solve(problem)
+    assert result.status == "infeasible", result.message
+    assert result.message
+
+
+def test_generic_problems_end_with_the_exact_newton_step():
+    # The claim of the method: the last step is the undamped Newton step inside all regions.
+    exact = 0
+    for seed in range(5):
+        result = _solve(random_problem(6, 15, 8, seed=seed))
+        assert result.status == "optimal"
+        exact += result.info["termination"] == "exact_newton_step"
+    assert exact >= 4
+
+
+def test_only_invalid_agents_are_resolved():
+    problem = random_problem(20, 15, 20, seed=3)
+    result = _solve(problem)
+    assert result.status == "optimal"
+    # Rounds re-solve a subset: the effective count is strictly below the round count,
+    # and agent solves add up to the effective iterations times the agent count.
+    assert result.effective_iterations < result.iterations
+    assert result.info["agent_solves"] == pytest.approx(result.effective_iterations * 20)
+
+
+def test_warm_start_from_the_optimum_needs_one_round():
+    problem = random_problem(8, 15, 10, seed=4)
+    first = _solve(problem)
+    with InProcessTransport(problem) as transport:
+        warm = solve_parametric(transport, problem.n, lam0=first.lam)
+    assert warm.status == "optimal"
+    assert warm.iterations == 1
+    np.testing.assert_allclose(np.concatenate(warm.x), np.concatenate(first.x), atol=1e-9)
