@@ -105,11 +105,16 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         launcher = importlib.import_module("coordinator.launcher")
     except ImportError:
         launcher = None
+    code = EXIT_OK
     if launcher is not None and hasattr(launcher, "run_demo"):
-        return int(launcher.run_demo())
-    report = run_random_bench([10], 20, None, seed=1)
+        print("== Over the bus: router, coordinator and agents as separate processes ==")
+        code = int(launcher.run_demo(subsystems=6, size=10, agents=2, seed=1))
+        if code != EXIT_OK:
+            return code
+    print("\n== The same problem, every method in this process (ratios in one run) ==")
+    report = run_random_bench([6], 10, 12, seed=1, show_progress=False)
     print_report(report, as_json=False)
-    return EXIT_OK
+    return code
 
 
 def _report_error(args: argparse.Namespace, message: str, code: int) -> int:

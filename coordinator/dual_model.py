@@ -1,8 +1,11 @@
 """The coordinator's model of the dual: the pieces agents sent, summed (report eqs. 74-75).
 
-Pure numerics. The model keeps a few recent pieces per agent; at any lambda it
-uses, per agent, the newest piece whose region contains that lambda, and it
-reports which agents have none (those must be re-solved).
+Pure numerics. Per agent the model has one *current* piece (the one valid at
+the last point evaluated) and remembers a few older ones. The current pieces
+are assembled once per change into stacked matrices, so that region
+membership of every agent, the dual value, gradient and Hessian, and the
+ratio test are a handful of vectorized operations however many agents there
+are.
 """
 
 from __future__ import annotations
@@ -26,13 +29,13 @@ class DualModel:
     Parameters
     ----------
     rows : mapping of str to int ndarray
-        Coupling rows touched by each agent.
+        Coupling rows touched by each agent (global indices).
     n : (k,) ndarray
         Coupling right-hand side.
     region_tol : float
         Scaled tolerance of region membership.
     cache_size : int
-        Pieces remembered per agent.
+        Pieces remembered per agent (the current one included).
     """
 
     def __init__(
@@ -42,108 +45,175 @@ class DualModel:
         region_tol: float = 1e-9,
         cache_size: int = 3,
     ) -> None:
+        self.names = list(rows)
         self.rows = {name: np.asarray(r, dtype=int) for name, r in rows.items()}
         self.n = np.asarray(n, dtype=float)
         self.k = self.n.shape[0]
         self.region_tol = region_tol
         self.cache_size = cache_size
-        self._cache: dict[str, list[DualPiece]] = {name: [] for name in self.rows}
+        # Per agent: newest first, each piece with its blocks in global coordinates.
+        self._cache: dict[str, list[tuple[DualPiece, _Blocks]]] = {name: [] for name in self.names}
+        self._dirty = True
+
+    # -- pieces ----------------------------------------------------------------------
 
     def clear(self) -> None:
         """Forget all pieces (after the agents' problems changed)."""
         for pieces in self._cache.values():
             pieces.clear()
+        self._dirty = True
 
     def add(self, piece: DualPiece) -> None:
-        """Remember a piece an agent sent."""
+        """Make a piece an agent sent the current piece of that agent."""
         cache = self._cache[piece.agent]
-        cache.insert(0, piece)
+        cache.insert(0, (piece, _Blocks(piece, self.rows[piece.agent])))
         del cache[self.cache_size :]
+        self._dirty = True
 
-    def newest(self, name: str) -> DualPiece:
-        """The most recent piece of agent ``name``."""
-        return self._cache[name][0]
+    def current(self) -> dict[str, DualPiece]:
+        """The current piece of every agent that has one."""
+        return {name: c[0][0] for name, c in self._cache.items() if c}
 
-    def piece_at(self, name: str, lam: np.ndarray) -> DualPiece | None:
-        """Newest piece of agent ``name`` whose region contains ``lam`` (global coordinates)."""
-        local = lam[self.rows[name]]
-        for piece in self._cache[name]:
-            if piece.contains(local, self.region_tol):
-                return piece
-        return None
+    def missing_at(self, lam: np.ndarray) -> list[str]:
+        """Agents with no piece valid at ``lam``; valid older pieces become current.
 
-    def pieces_at(self, lam: np.ndarray) -> tuple[dict[str, DualPiece], list[str]]:
-        """Valid pieces at ``lam`` and the names of agents without one."""
-        valid: dict[str, DualPiece] = {}
-        missing: list[str] = []
-        for name in self.rows:
-            piece = self.piece_at(name, lam)
-            if piece is None:
-                missing.append(name)
+        Parameters
+        ----------
+        lam : (k,) ndarray
+            Global coupling multipliers.
+
+        Returns
+        -------
+        list of str
+            Names of the agents that must be re-solved at ``lam``.
+        """
+        missing = []
+        for name in self._outside(lam):
+            cache = self._cache[name]
+            local = lam[self.rows[name]]
+            for pos in range(1, len(cache)):
+                if cache[pos][0].contains(local, self.region_tol):
+                    cache.insert(0, cache.pop(pos))
+                    self._dirty = True
+                    break
             else:
-                valid[name] = piece
-        return valid, missing
+                missing.append(name)
+        return missing
 
-    def value(self, pieces: Mapping[str, DualPiece], lam: np.ndarray) -> float:
-        """Dual value ``sum_i g_i(lam) - lam'n``."""
-        total = -float(lam @ self.n)
-        for name, piece in pieces.items():
-            total += piece.value(lam[self.rows[name]])
-        return total
+    def _outside(self, lam: np.ndarray) -> list[str]:
+        """Agents whose current piece does not contain ``lam`` (or who have none)."""
+        self._assemble()
+        outside = set(self._without_piece)
+        if self._R.shape[0]:
+            lam_norm = float(np.sqrt(lam @ lam))
+            slack = self._k - self._R @ lam
+            bad = slack < -self.region_tol * (1.0 + lam_norm + np.abs(self._k))
+            if np.any(bad):
+                outside.update(self._row_owner[np.flatnonzero(bad)])
+        return [name for name in self.names if name in outside]
 
-    def gradient(self, pieces: Mapping[str, DualPiece], lam: np.ndarray) -> np.ndarray:
+    # -- assembly --------------------------------------------------------------------
+
+    def _assemble(self) -> None:
+        if not self._dirty:
+            return
+        current = [(name, c[0][1]) for name, c in self._cache.items() if c]
+        have = {name for name, _ in current}
+        self._without_piece = [name for name in self.names if name not in have]
+        cat = np.concatenate
+        blocks = [b for _, b in current]
+        offsets = np.cumsum([0] + [b.region_k.size for b in blocks])
+        n_rows = int(offsets[-1])
+        if n_rows:
+            self._R = sp.csr_matrix(
+                (
+                    cat([b.r_vals for b in blocks]),
+                    (cat([b.r_rows + off for b, off in zip(blocks, offsets, strict=False)]),
+                     cat([b.r_cols for b in blocks])),
+                ),
+                shape=(n_rows, self.k),
+            )
+            self._k = cat([b.region_k for b in blocks])
+            owners = np.array([name for name, _ in current], dtype=object)
+            self._row_owner = np.repeat(owners, np.diff(offsets))
+        else:
+            self._R = sp.csr_matrix((0, self.k))
+            self._k = np.zeros(0)
+            self._row_owner = np.zeros(0, dtype=object)
+        self._R_abs = abs(self._R)
+        if blocks:
+            neg_h = sp.csr_matrix(
+                (cat([b.h_vals for b in blocks]),
+                 (cat([b.h_rows for b in blocks]), cat([b.h_cols for b in blocks]))),
+                shape=(self.k, self.k),
+            )
+        else:
+            neg_h = sp.csr_matrix((self.k, self.k))
+        self._neg_hessian = neg_h.toarray() if self.k <= SPARSE_THRESHOLD else neg_h.tocsc()
+        q = np.zeros(self.k)
+        for name, b in current:
+            q[self.rows[name]] += b.q
+        self._q = q
+        self._c = float(sum(b.c for b in blocks))
+        self._dirty = False
+
+    # -- evaluation (current pieces) ----------------------------------------------------
+
+    def value(self, lam: np.ndarray) -> float:
+        """Dual value ``sum_i g_i(lam) - lam'n`` from the current pieces."""
+        self._assemble()
+        return float(-0.5 * lam @ (self._neg_hessian @ lam) + (self._q - self.n) @ lam + self._c)
+
+    def gradient(self, lam: np.ndarray) -> np.ndarray:
         """Dual gradient ``sum_i M_i x_i(lam) - n`` (the coupling residual)."""
-        grad = -self.n.copy()
-        for name, piece in pieces.items():
-            r = self.rows[name]
-            grad[r] += piece.gradient(lam[r])
-        return grad
+        self._assemble()
+        return -(self._neg_hessian @ lam) + self._q - self.n
 
-    def negative_hessian(self, pieces: Mapping[str, DualPiece]) -> np.ndarray | sp.csc_matrix:
+    def negative_hessian(self) -> np.ndarray | sp.csc_matrix:
         """``-sum_i Q_i`` scattered to global rows (positive semidefinite)."""
-        if self.k <= SPARSE_THRESHOLD:
-            H = np.zeros((self.k, self.k))
-            for name, piece in pieces.items():
-                r = self.rows[name]
-                H[np.ix_(r, r)] -= piece.Q
-            return H
-        rr, cc, vv = [], [], []
-        for name, piece in pieces.items():
-            r = self.rows[name]
-            ii, jj = np.meshgrid(r, r, indexing="ij")
-            rr.append(ii.ravel())
-            cc.append(jj.ravel())
-            vv.append(-piece.Q.ravel())
-        if not rr:
-            return sp.csc_matrix((self.k, self.k))
-        return sp.csc_matrix(
-            (np.concatenate(vv), (np.concatenate(rr), np.concatenate(cc))), shape=(self.k, self.k)
-        )
+        self._assemble()
+        return self._neg_hessian
 
-    def curvature(self, pieces: Mapping[str, DualPiece], d: np.ndarray) -> float:
+    def curvature(self, d: np.ndarray) -> float:
         """Second derivative ``d' (sum_i Q_i) d`` of the dual along ``d`` (<= 0)."""
-        total = 0.0
-        for name, piece in pieces.items():
-            dl = d[self.rows[name]]
-            total += float(dl @ (piece.Q @ dl))
-        return total
+        self._assemble()
+        return -float(d @ (self._neg_hessian @ d))
 
-    def max_step(self, pieces: Mapping[str, DualPiece], lam: np.ndarray, d: np.ndarray) -> float:
-        """Largest ``t >= 0`` with ``lam + t d`` in every piece's region (``inf`` if unbounded)."""
-        t_max = np.inf
-        for name, piece in pieces.items():
-            if piece.region_k.size == 0:
-                continue
-            r = self.rows[name]
-            rate = piece.region_H @ d[r]
-            slack = np.maximum(piece.slack(lam[r]), 0.0)
-            moving = rate > 1e-14 * (1.0 + np.abs(piece.region_H) @ np.abs(d[r]))
-            if np.any(moving):
-                t_max = min(t_max, float(np.min(slack[moving] / rate[moving])))
-        return t_max
+    def max_step(self, lam: np.ndarray, d: np.ndarray) -> float:
+        """Largest ``t >= 0`` with ``lam + t d`` in every current region (``inf`` if unbounded)."""
+        self._assemble()
+        if not self._R.shape[0]:
+            return np.inf
+        rate = self._R @ d
+        slack = np.maximum(self._k - self._R @ lam, 0.0)
+        moving = rate > 1e-14 * (1.0 + self._R_abs @ np.abs(d))
+        if not np.any(moving):
+            return np.inf
+        return float(np.min(slack[moving] / rate[moving]))
 
 
-def newton_direction(neg_hessian: np.ndarray | sp.csc_matrix, grad: np.ndarray, reg: float) -> np.ndarray:
+class _Blocks:
+    """A piece's region and Hessian as coordinate lists in global coupling rows."""
+
+    __slots__ = ("c", "h_cols", "h_rows", "h_vals", "q", "r_cols", "r_rows", "r_vals", "region_k")
+
+    def __init__(self, piece: DualPiece, rows: np.ndarray) -> None:
+        rr, cc = np.nonzero(piece.region_H)
+        self.r_rows = rr
+        self.r_cols = rows[cc]
+        self.r_vals = piece.region_H[rr, cc]
+        self.region_k = piece.region_k
+        t = rows.size
+        self.h_rows = np.repeat(rows, t)
+        self.h_cols = np.tile(rows, t)
+        self.h_vals = -piece.Q.ravel()
+        self.q = piece.q
+        self.c = piece.c
+
+
+def newton_direction(
+    neg_hessian: np.ndarray | sp.csc_matrix, grad: np.ndarray, reg: float
+) -> np.ndarray:
     """Solve ``(-Q + delta I) d = grad`` for the ascent direction of the concave dual.
 
     ``delta = reg * max(1, max diag(-Q))`` keeps the system definite where some

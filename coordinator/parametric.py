@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from agents.errors import AgentError
-from agents.piece import DualPiece, PrimalReport
+from agents.piece import PrimalReport
 from coordinator.dual_model import DualModel, newton_direction
 from coordinator.result import SolveResult
 from coordinator.transport import AgentTransport
@@ -78,12 +78,12 @@ class _Counters:
     trace: list[dict[str, Any]] = field(default_factory=list)
 
 
-class _Infeasible(Exception):
+class _InfeasibleError(Exception):
     """The dual is unbounded along a certified ray: the coupled problem is infeasible."""
 
 
-class _IterationLimit(Exception):
-    pass
+class _IterationLimitError(Exception):
+    """The round limit was reached."""
 
 
 ProgressCallback = Callable[[dict[str, Any]], None]
@@ -127,7 +127,7 @@ class ParametricCoordinator:
         if not names:
             return
         if counters.rounds >= self.settings.max_iterations:
-            raise _IterationLimit
+            raise _IterationLimitError
         t0 = time.perf_counter()
         rows = self.model.rows
         replies = self.transport.call("piece", {name: (lam[rows[name]],) for name in names})
@@ -138,25 +138,20 @@ class ParametricCoordinator:
         counters.effective += len(names) / len(self.names)
         counters.agent_solves += len(names)
 
-    def _pieces(self, lam: np.ndarray, counters: _Counters) -> dict[str, DualPiece]:
-        pieces, missing = self.model.pieces_at(lam)
-        self._request(lam, missing, counters)
-        if missing:
-            pieces, still = self.model.pieces_at(lam)
-            for name in still:
-                # A piece must contain the point it was computed at; accept it on rounding.
-                pieces[name] = self.model.newest(name)
-        return pieces
+    def _ensure(self, lam: np.ndarray, counters: _Counters) -> None:
+        """Make every agent's current piece valid at ``lam``, re-solving only where needed."""
+        self._request(lam, self.model.missing_at(lam), counters)
 
     # -- Newton loop ----------------------------------------------------------------
 
-    def _newton(self, lam: np.ndarray, counters: _Counters) -> tuple[np.ndarray, dict[str, DualPiece]]:
+    def _newton(self, lam: np.ndarray, counters: _Counters) -> np.ndarray:
         s = self.settings
-        pieces = self._pieces(lam, counters)
+        model = self.model
+        self._ensure(lam, counters)
         while True:
             t0 = time.perf_counter()
-            grad = self.model.gradient(pieces, lam)
-            value = self.model.value(pieces, lam)
+            grad = model.gradient(lam)
+            value = model.value(lam)
             residual = float(np.max(np.abs(grad), initial=0.0))
             counters.trace.append(
                 {"iteration": counters.rounds, "dual": value, "residual": residual}
@@ -169,8 +164,8 @@ class ParametricCoordinator:
             if residual <= s.gradient_tol * self._grad_scale:
                 counters.coordinator_time_s += time.perf_counter() - t0
                 counters.termination = "coupling_residual"
-                return lam, pieces
-            neg_hess = self.model.negative_hessian(pieces)
+                return lam
+            neg_hess = model.negative_hessian()
             d = newton_direction(neg_hess, grad, s.hessian_reg)
             slope = float(grad @ d)
             if not slope > 0.0:
@@ -178,27 +173,27 @@ class ParametricCoordinator:
                 # gradient, scaled by the largest curvature so the trial stays sensible.
                 d = grad / max(1e-300, _max_diagonal(neg_hess))
                 slope = float(grad @ d)
-            t_max = self.model.max_step(pieces, lam, d)
+            t_max = model.max_step(lam, d)
+            curvature = model.curvature(d)
             counters.newton_steps += 1
             if counters.newton_steps > 20 * s.max_iterations:
-                raise _IterationLimit
+                raise _IterationLimitError
             if t_max >= 1.0:
                 candidate = lam + d
-                cand_grad = self.model.gradient(pieces, candidate)
+                cand_grad = model.gradient(candidate)
                 if np.max(np.abs(cand_grad)) <= s.gradient_tol * self._grad_scale:
                     counters.coordinator_time_s += time.perf_counter() - t0
                     counters.termination = "exact_newton_step"
-                    return candidate, pieces
-                curvature = self.model.curvature(pieces, d)
+                    return candidate
                 if np.isinf(t_max) and slope > 0 and abs(curvature) <= 1e-9 * abs(slope):
-                    raise _Infeasible(
+                    raise _InfeasibleError(
                         "the dual increases without bound along a ray inside every "
                         "agent's region (coupling constraints cannot be met)"
                     )
             counters.coordinator_time_s += time.perf_counter() - t0
-            lam, pieces = self._line_search(lam, d, value, slope, t_max, pieces, counters)
+            lam = self._line_search(lam, d, value, slope, curvature, t_max, counters)
             if np.max(np.abs(lam)) > s.divergence_bound:
-                raise _Infeasible(
+                raise _InfeasibleError(
                     f"coupling multipliers exceed {s.divergence_bound:g}: the dual is "
                     "unbounded, the coupling constraints cannot be met"
                 )
@@ -209,30 +204,34 @@ class ParametricCoordinator:
         d: np.ndarray,
         value: float,
         slope: float,
+        curvature: float,
         t_max: float,
-        pieces: dict[str, DualPiece],
         counters: _Counters,
-    ) -> tuple[np.ndarray, dict[str, DualPiece]]:
-        """Find a step with sufficient increase; re-solve only agents whose region a trial leaves."""
+    ) -> np.ndarray:
+        """Find a step with sufficient increase; re-solve only agents whose region a trial leaves.
+
+        Returns the accepted point; on return every agent's current piece is valid there.
+        """
         s = self.settings
+        model = self.model
         lo = min(t_max, 1.0)
         t = 1.0 if t_max < 1.0 else min(t_max, 1e6)
         # Regularized null directions can make d enormous: the first trial stays within
         # a bounded distance so that agents are not asked at absurd prices.
-        reach = s.max_trial_ratio * (1.0 + float(np.max(np.abs(lam), initial=0.0)) + self._last_step)
+        lam_size = float(np.max(np.abs(lam), initial=0.0))
+        reach = s.max_trial_ratio * (1.0 + lam_size + self._last_step)
         d_norm = float(np.max(np.abs(d), initial=0.0))
         if t * d_norm > reach:
             t = max(reach / d_norm, lo * (1.0 + 1e-6))
-        # Inside [0, lo] the model is exact; beyond it every trial is evaluated exactly.
+        # Slope at the end of the exact segment [0, lo] of the current model.
+        lo_slope = slope + lo * curvature
         for _ in range(60):
             trial = lam + t * d
-            trial_pieces = self._pieces(trial, counters)
-            trial_value = self.model.value(trial_pieces, trial)
-            if trial_value >= value + s.armijo * t * slope:
+            self._ensure(trial, counters)
+            if model.value(trial) >= value + s.armijo * t * slope:
                 self._last_step = t * d_norm
-                return trial, trial_pieces
-            trial_slope = float(self.model.gradient(trial_pieces, trial) @ d)
-            lo_slope = slope + lo * self.model.curvature(pieces, d)
+                return trial
+            trial_slope = float(model.gradient(trial) @ d)
             if lo_slope > trial_slope:
                 t_new = lo + lo_slope * (t - lo) / (lo_slope - trial_slope)
             else:
@@ -245,7 +244,8 @@ class ParametricCoordinator:
         t = lo * (1.0 - 1e-9) if lo > 0 else 1e-9
         trial = lam + t * d
         self._last_step = t * d_norm
-        return trial, self._pieces(trial, counters)
+        self._ensure(trial, counters)
+        return trial
 
     # -- public entry -------------------------------------------------------------
 
@@ -268,15 +268,18 @@ class ParametricCoordinator:
         prox_rounds = 0
         try:
             while True:
-                lam, _pieces = self._newton(lam, counters)
-                counters.dual_value = self.model.value(_pieces, lam)
+                lam = self._newton(lam, counters)
+                counters.dual_value = self.model.value(lam)
+                regularized = any(p.regularized for p in self.model.current().values())
                 reports = self.transport.call(
                     "primal", {name: (lam[self.model.rows[name]],) for name in self.names}
                 )
-                if not any(p.regularized for p in _pieces.values()):
+                if not regularized:
                     break
                 moves = self.transport.call("recenter", {name: () for name in self.names})
-                x_scale = 1.0 + max(float(np.max(np.abs(r.x), initial=0.0)) for r in reports.values())
+                x_scale = 1.0 + max(
+                    float(np.max(np.abs(r.x), initial=0.0)) for r in reports.values()
+                )
                 prox_rounds += 1
                 self.model.clear()
                 if max(moves.values()) <= self.settings.prox_tol * x_scale:
@@ -289,9 +292,9 @@ class ParametricCoordinator:
         except AgentError as err:
             status = "infeasible" if err.kind == "infeasible" else "error"
             return self._finish(status, lam, {}, counters, start, str(err))
-        except _Infeasible as err:
+        except _InfeasibleError as err:
             return self._finish("infeasible", lam, {}, counters, start, str(err))
-        except _IterationLimit:
+        except _IterationLimitError:
             return self._finish(
                 "max_iterations", lam, {}, counters, start,
                 f"no exact optimum within {self.settings.max_iterations} rounds",

@@ -216,9 +216,10 @@ class _Gen:
         R = self.rng.normal(size=(n, n)) / np.sqrt(n)
         return R.T @ R + 0.1 * np.eye(n)
 
-    def rows(self, m: int) -> np.ndarray:
-        """``m`` sparse-ish random rows, none of them zero."""
-        A = self.rng.normal(size=(m, self.n)) * (self.rng.random((m, self.n)) < self.density)
+    def rows(self, m: int, dense: bool = False) -> np.ndarray:
+        """``m`` random rows with the configured density (or full), none of them zero."""
+        density = 1.0 if dense else self.density
+        A = self.rng.normal(size=(m, self.n)) * (self.rng.random((m, self.n)) < density)
         for i in np.flatnonzero(~A.any(axis=1)):
             A[i, self.rng.integers(self.n)] = self.rng.choice([-1.0, 1.0])
         return A
@@ -269,7 +270,9 @@ def _generic(g: _Gen, name: str) -> Subproblem:
 
 
 def _licq(g: _Gen, name: str) -> Subproblem:
-    base = g.rows(2)
+    # Dense base rows: independent of each other, so the only dependencies
+    # among the active rows are the designed ones.
+    base = g.rows(2, dense=True)
     # Duplicate of row 0 and the sum of rows 0 and 1: dependent, all tight at x0.
     active = np.vstack([base, base[[0]], base[[0]] + base[[1]]])
     mu = g.rng.uniform(0.5, 1.5, active.shape[0])
@@ -286,7 +289,9 @@ def _licq(g: _Gen, name: str) -> Subproblem:
 def _weakly_active(g: _Gen, name: str) -> Subproblem:
     n_weak = max(1, g.n // 4)
     n_strong = 1 if g.n >= 3 else 0
-    weak, strong = g.rows(n_weak), g.rows(n_strong)
+    # Dense tight rows keep the active set linearly independent, so the zero
+    # multipliers are unique rather than one of many splittings.
+    weak, strong = g.rows(n_weak, dense=True), g.rows(n_strong, dense=True)
     extra = g.rows(_n_rows(g.n))
     H = g.pd_hessian()
     f = g.kkt_cost(H, strong, g.rng.uniform(0.5, 1.5, n_strong))

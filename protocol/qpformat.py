@@ -367,10 +367,13 @@ def _parse_block(
 
 
 def _check_keys(doc: dict, allowed: set[str], required: set[str], where: _Where,
-                field: str) -> None:
+                field: str, inner: str | None = None) -> None:
+    """Check keys of an object; ``inner`` names a sub-object of ``field`` (triplet, raw array)."""
     for key in sorted(required):
         if key not in doc:
-            raise where.error("missing", key)
+            if inner is None:
+                raise where.error("missing", key)
+            raise where.error(f"{inner} is missing key {key!r}", field)
     unknown = sorted(str(key) for key in doc if key not in allowed)
     if unknown:
         raise where.error(f"unknown key(s) {unknown}; allowed: {sorted(allowed)}", field)
@@ -460,7 +463,7 @@ def _parse_matrix(
 
 
 def _parse_triplet(value: dict, field: str, where: _Where, binary: bool) -> sp.csr_matrix:
-    _check_keys(value, _TRIPLET_KEYS, _TRIPLET_KEYS, where, field)
+    _check_keys(value, _TRIPLET_KEYS, _TRIPLET_KEYS, where, field, inner="sparse triplet")
     shape = value["shape"]
     if (not isinstance(shape, list) or len(shape) != 2
             or not all(type(d) is int and d >= 0 for d in shape)):
@@ -498,7 +501,7 @@ def _parse_index_array(value: Any, key: str, field: str, where: _Where,
 
 
 def _parse_raw(value: dict, field: str, where: _Where) -> np.ndarray:
-    _check_keys(value, _RAW_KEYS, _RAW_KEYS, where, field)
+    _check_keys(value, _RAW_KEYS, _RAW_KEYS, where, field, inner="raw array")
     dtype_text, shape, data = value["dtype"], value["shape"], value["data"]
     try:
         dtype = np.dtype(dtype_text) if isinstance(dtype_text, str) else None

@@ -12,18 +12,25 @@ from protocol.problem import CoupledProblem, as_dense
 UNIQUE_X_KINDS = ("generic", "licq", "weakly_active", "redundant", "equality")
 
 
-def oracle(problem: CoupledProblem) -> SolveResult:
-    """proxsuite at tight tolerance, cross-checked against PIQP on the objective.
+def oracle(problem: CoupledProblem, large: bool = False) -> SolveResult:
+    """An independent centralized solution at tight tolerance.
 
-    proxsuite (augmented Lagrangian) is the x oracle: on degenerate instances
-    (weakly active constraints) the interior-point solvers stop with x errors
-    around 1e-5 although their objective is accurate to 1e-10.
+    proxsuite (augmented Lagrangian) is the x oracle, cross-checked against
+    PIQP on the objective: on degenerate instances (weakly active
+    constraints) the interior-point solvers stop with x errors around 1e-5
+    although their objective is accurate to 1e-10. For large instances
+    (``large=True``, thousands of variables) proxsuite is too slow at this
+    tolerance, and PIQP is cross-checked against Clarabel instead.
     """
-    reference = solve_centralized(problem, solver="proxsuite", tol=1e-11)
-    piqp = solve_centralized(problem, solver="piqp", tol=1e-10)
-    assert piqp.status == reference.status, (piqp.status, reference.status)
+    if large:
+        reference = solve_centralized(problem, solver="piqp", tol=1e-10)
+        other = solve_centralized(problem, solver="clarabel", tol=1e-10)
+    else:
+        reference = solve_centralized(problem, solver="proxsuite", tol=1e-11)
+        other = solve_centralized(problem, solver="piqp", tol=1e-10)
+    assert other.status == reference.status, (other.status, reference.status)
     if reference.status == "optimal":
-        assert abs(piqp.objective - reference.objective) <= 1e-7 * (1 + abs(piqp.objective))
+        assert abs(other.objective - reference.objective) <= 1e-7 * (1 + abs(other.objective))
     return reference
 
 

@@ -64,7 +64,7 @@ def test_fixed_regression_cases(subsystems, size, coupling, kind, seed):
 def test_large_cases(subsystems, size, coupling):
     problem = random_problem(subsystems, size, coupling, seed=11, kind="generic")
     result = _solve(problem)
-    assert_matches(result, oracle(problem), compare_x=True)
+    assert_matches(result, oracle(problem, large=True), compare_x=True)
 
 
 @pytest.mark.parametrize("kind", ["infeasible_local", "infeasible_coupling"])

@@ -20,6 +20,7 @@ multipliers are in ``info['eq_multipliers']``.
 
 from __future__ import annotations
 
+import itertools
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -33,9 +34,11 @@ from protocol.problem import CoupledProblem
 SOLVERS = ("piqp", "proxsuite", "clarabel")
 # ProxQP and Clarabel expect large finite numbers rather than infinities.
 _BIG = 1e20
-_PROXQP_EPS_INF = 1e-6
-_PROXQP_RETRY = True
-_PROXQP_PIS = True
+# First-pass ProxQP infeasibility tolerance (its default), and the iteration
+# budget of the run that confirms an infeasibility verdict (feasible test
+# problems converge in well under 100 iterations).
+_PROXQP_EPS_INF = 1e-4
+_PROXQP_CONFIRM_ITER = 1000
 
 
 @dataclass(frozen=True)
@@ -96,7 +99,7 @@ class StackedQP:
 
 def _ranges(sizes: list[int]) -> list[slice]:
     ends = np.cumsum([0, *sizes])
-    return [slice(int(a), int(b)) for a, b in zip(ends[:-1], ends[1:], strict=True)]
+    return [slice(int(a), int(b)) for a, b in itertools.pairwise(ends)]
 
 
 def stack_problem(problem: CoupledProblem) -> StackedQP:
@@ -199,6 +202,15 @@ def solve_centralized(
         ``info['solver_time_s']`` is the time the back end reports itself.
         ``info`` also has ``solver``, ``raw_status``, ``ineq_multipliers`` and
         ``eq_multipliers`` (per subproblem, same sign convention).
+
+    Notes
+    -----
+    ProxQP's own infeasibility verdicts are unreliable on degenerate feasible
+    problems, so a ``proxsuite`` infeasible/unbounded verdict is re-checked by
+    a second run with a tight infeasibility tolerance (at most 1000
+    iterations); the reported time and iterations cover both runs.  Sparse
+    ProxQP also scales poorly (seconds at ~1000 variables with dense local
+    blocks); prefer PIQP or Clarabel for large instances.
     """
     if solver not in SOLVERS:
         raise ValueError(f"unknown solver {solver!r}; choose one of {SOLVERS}")
@@ -237,6 +249,8 @@ def solve_centralized(
         info["ineq_multipliers"] = [np.array(raw.z_ineq[s]) for s in stacked.ineq_slices]
     if raw.status == "max_iterations":
         result.message = f"{solver} stopped at the iteration limit ({max_iter})"
+    elif raw.raw_status.startswith("Almost"):
+        result.message = f"{solver} reached only its reduced accuracy ({raw.raw_status})"
     return result
 
 
@@ -287,20 +301,29 @@ def _solve_piqp(qp: StackedQP, tol: float, max_iter: int) -> _Raw:
 
 
 def _solve_proxsuite(qp: StackedQP, tol: float, max_iter: int) -> _Raw:
-    raw = _proxsuite_once(qp, tol, max_iter, precondition=True)
-    if raw.status in ("infeasible", "unbounded") and _PROXQP_RETRY:
-        # ProxQP's Ruiz preconditioner can trigger a spurious infeasibility
-        # verdict in the first iteration (seen on PSD Hessians); an oracle must
-        # not report that, so confirm on the unscaled problem.
-        again = _proxsuite_once(qp, tol, max_iter, precondition=False)
-        again.iterations += raw.iterations
-        again.solver_time_s += raw.solver_time_s
-        again.wall_s += raw.wall_s
-        raw = again
+    raw = _proxsuite_once(qp, tol, max_iter, precondition=True, eps_inf=_PROXQP_EPS_INF)
+    if raw.status in ("infeasible", "unbounded"):
+        # ProxQP's infeasibility test gives false verdicts on degenerate
+        # feasible problems (PSD or zero Hessians, tiny LPs), with or without
+        # its preconditioner.  Confirm with a tight infeasibility tolerance,
+        # which never triggers falsely but rarely triggers at all: if that run
+        # converges the verdict was wrong; if it runs out of iterations the
+        # verdict stands.
+        check = _proxsuite_once(qp, tol, min(max_iter, _PROXQP_CONFIRM_ITER),
+                                precondition=False, eps_inf=max(tol, 1e-12))
+        if check.status == "optimal":
+            check.iterations += raw.iterations
+            check.solver_time_s += raw.solver_time_s
+            check.wall_s += raw.wall_s
+            return check
+        raw.iterations += check.iterations
+        raw.solver_time_s += check.solver_time_s
+        raw.wall_s += check.wall_s
     return raw
 
 
-def _proxsuite_once(qp: StackedQP, tol: float, max_iter: int, precondition: bool) -> _Raw:
+def _proxsuite_once(qp: StackedQP, tol: float, max_iter: int, precondition: bool,
+                    eps_inf: float) -> _Raw:
     from proxsuite import proxqp
 
     n = qp.n_vars
@@ -320,13 +343,8 @@ def _proxsuite_once(qp: StackedQP, tol: float, max_iter: int, precondition: bool
     s.check_duality_gap = True
     s.eps_duality_gap_abs = tol
     s.eps_duality_gap_rel = 0.0
-    s.eps_primal_inf = _PROXQP_EPS_INF
-    s.eps_dual_inf = _PROXQP_EPS_INF
-    # ProxQP's infeasibility test gives false verdicts on degenerate feasible
-    # problems.  With this setting it then minimizes the constraint violation
-    # instead and reports SOLVED_CLOSEST_PRIMAL_FEASIBLE; the violation of
-    # that point tells a true verdict from a false one.
-    s.primal_infeasibility_solving = _PROXQP_PIS
+    s.eps_primal_inf = eps_inf
+    s.eps_dual_inf = eps_inf
     s.max_iter = max_iter
     s.verbose = False
     s.compute_timings = True
@@ -347,15 +365,11 @@ def _proxsuite_once(qp: StackedQP, tol: float, max_iter: int, precondition: bool
         out.PROXQP_DUAL_INFEASIBLE: "unbounded",
         out.PROXQP_MAX_ITER_REACHED: "max_iterations",
     }
-    x = np.array(res.x)
-    status = mapping.get(res.info.status, "error")
-    if res.info.status == out.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE:
-        status = "optimal" if _violation(qp, x) <= _feasibility_tol(qp, tol) else "infeasible"
     z = np.array(res.z)
     return _Raw(
-        status=status,
+        status=mapping.get(res.info.status, "error"),
         raw_status=str(getattr(res.info.status, "name", res.info.status)),
-        x=x,
+        x=np.array(res.x),
         y_eq=np.array(res.y) if n_eq else np.zeros(0),
         z_ineq=z[: qp.G.shape[0]] if n_in else np.zeros(0),
         iterations=int(res.info.iter),
@@ -363,23 +377,6 @@ def _proxsuite_once(qp: StackedQP, tol: float, max_iter: int, precondition: bool
         solver_time_s=float(res.info.run_time) * 1e-6,
         wall_s=wall,
     )
-
-
-def _violation(qp: StackedQP, x: np.ndarray) -> float:
-    """Largest violation of any constraint of ``qp`` at ``x``."""
-    parts = [
-        np.abs(qp.A_eq @ x - qp.b_eq),
-        np.maximum(qp.G @ x - qp.h, 0.0),
-        np.maximum(qp.lb - x, 0.0),
-        np.maximum(x - qp.ub, 0.0),
-    ]
-    return float(max((np.max(p, initial=0.0) for p in parts), default=0.0))
-
-
-def _feasibility_tol(qp: StackedQP, tol: float) -> float:
-    finite = [qp.b_eq, qp.h, qp.lb[np.isfinite(qp.lb)], qp.ub[np.isfinite(qp.ub)]]
-    scale = max((float(np.max(np.abs(v), initial=0.0)) for v in finite), default=0.0)
-    return max(1e-6, 1e3 * tol) * (1.0 + scale)
 
 
 def _solve_clarabel(qp: StackedQP, tol: float, max_iter: int) -> _Raw:
