@@ -23,6 +23,7 @@ are scaled to unit norm so that a slack is a distance in lambda space.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,7 +58,7 @@ class AffineLaw:
         return self.X @ lam + self.x0
 
     def multipliers(self, lam: np.ndarray, n_rows: int) -> np.ndarray:
-        """Signed multipliers of all ``n_rows`` stacked rows at ``lam`` (zero off the active set)."""
+        """Signed multipliers of all ``n_rows`` stacked rows at ``lam`` (0 off the active set)."""
         mu = np.zeros(n_rows)
         mu[self.active] = self.U @ lam + self.u0
         return mu
@@ -70,7 +71,7 @@ class PieceData:
     Q: np.ndarray
     q: np.ndarray
     c: float
-    region_H: np.ndarray
+    region_H: np.ndarray  # noqa: N815 - the name of DualPiece's field
     region_k: np.ndarray
     law: AffineLaw
 
@@ -174,7 +175,10 @@ def build_piece(
     # Equalities first, then strongest multipliers: dependent rows dropped last-come.
     priority = np.lexsort((-np.abs(mu[candidates]), ~is_eq[candidates]))
     order = candidates[priority]
-    B = sla.solve_triangular(L, C[order].T, lower=True, check_finite=False) if order.size else np.zeros((L.shape[0], 0))
+    if order.size:
+        B = sla.solve_triangular(L, C[order].T, lower=True, check_finite=False)
+    else:
+        B = np.zeros((L.shape[0], 0))
     active, Qb, Rb = independent_active_set(B, order, rank_tol)
 
     upper_side = mu[active] > 0.0
@@ -238,57 +242,46 @@ def build_piece(
 # lb = ub) and general rows R (equalities and active inequalities), the free variables
 # z = x[f] solve
 #
-#     [H_ff  G_f'] [z ]   [-(f_f + M_f' lam + H_fF x_F)]
-#     [G_f   0   ] [nu] = [ h_R - G_F x_F               ]
+#     [H_ff  G_f'] [z ]   [-(f + M' lam + H_:F x_F)_f]
+#     [G_f   0   ] [nu] = [ h_R - G_F x_F            ]
 #
 # with G = C_R (rows of [Aeq; A]); the multipliers of the fixed variables follow from
-# stationarity, mu_F = -(H x + f + M' lam + G' nu)_F. One sparse LU of this matrix gives
-# both the point solution at one lambda and the affine law (t + 1 right-hand sides).
+# stationarity, mu_F = -(H x + f + M' lam + G' nu)_F. One LU of this matrix (sparse, or
+# dense when small) gives the point solution at one lambda and the affine law (t + 1
+# right-hand sides). Only the free variables enter the factorization.
 # ---------------------------------------------------------------------------------------------
 
 #: KKT systems up to this size (or denser than ``_DENSE_FILL``) use dense LU.
-_DENSE_KKT = 160
-_DENSE_FILL = 0.15
+_DENSE_KKT = 200
+_DENSE_FILL = 0.1
 #: Relative LU pivot below which an active set counts as linearly dependent.
 _SINGULAR_PIVOT = 1e-13
 
 
-class SingularActiveSet(Exception):
+class SingularActiveSetError(Exception):
     """The KKT matrix of an active set is singular (dependent active rows)."""
 
 
-@dataclass(frozen=True)
 class LocalQP:
     """Sparse data of ``min 1/2 x'Hx + f'x + lam'Mx  s.t.  bl <= [I; Aeq; A] x <= bu``.
 
-    Stacked rows: the ``n`` bounds, then the ``p`` equalities, then the ``m`` inequalities
-    (the same stacking as :func:`build_piece`).
+    Stacked rows: the ``n`` bounds, then the ``p`` equalities, then the ``m``
+    inequalities (the stacking of :func:`build_piece`). Rows whose two sides
+    coincide (equalities and variables with ``lb = ub``) are equality rows:
+    their multipliers have no sign.
 
-    Attributes
+    Parameters
     ----------
-    H : (n, n) csr_matrix
+    H : (n, n) matrix
         Hessian (already regularized, positive definite).
-    M : (t, n) csr_matrix
+    M : (t, n) matrix
         Coupling rows the subproblem touches.
-    G : (p + m, n) csr_matrix
-        General rows ``[Aeq; A]``.
-    bl, bu : (n + p + m,) ndarray
-        Stacked lower and upper bounds (``-inf`` / ``inf`` where absent).
-    is_eq : (n + p + m,) bool ndarray
-        Rows whose two sides coincide (equalities and fixed variables): their
-        multipliers have no sign.
+    Aeq, beq, A, b, lb, ub : matrices and vectors
+        Local constraints ``Aeq x = beq``, ``A x <= b``, ``lb <= x <= ub``.
     """
 
-    H: sp.csr_matrix
-    M: sp.csr_matrix
-    G: sp.csr_matrix
-    bl: np.ndarray
-    bu: np.ndarray
-    is_eq: np.ndarray
-
-    @classmethod
-    def create(
-        cls,
+    def __init__(
+        self,
         H: sp.spmatrix | np.ndarray,
         M: sp.spmatrix | np.ndarray,
         Aeq: sp.spmatrix | np.ndarray,
@@ -297,37 +290,58 @@ class LocalQP:
         b: np.ndarray,
         lb: np.ndarray,
         ub: np.ndarray,
-    ) -> LocalQP:
-        """Stack the local constraints (bounds, equalities, inequalities)."""
+    ) -> None:
         H = sp.csr_matrix(H, dtype=float)
         n = H.shape[0]
-        Aeq = sp.csr_matrix(Aeq, dtype=float).reshape((-1, n)) if n else sp.csr_matrix((0, 0))
-        A = sp.csr_matrix(A, dtype=float).reshape((-1, n)) if n else sp.csr_matrix((0, 0))
-        p, m = Aeq.shape[0], A.shape[0]
-        G = sp.vstack([Aeq, A], format="csr") if p + m else sp.csr_matrix((0, n))
+        Aeq = sp.csr_matrix(Aeq, dtype=float)
+        A = sp.csr_matrix(A, dtype=float)
+        if Aeq.shape[1] != n:
+            Aeq = sp.csr_matrix((0, n))
+        if A.shape[1] != n:
+            A = sp.csr_matrix((0, n))
+        self.n = n
+        self.p, self.m = Aeq.shape[0], A.shape[0]
+        self.G = sp.vstack([Aeq, A], format="csr") if self.p + self.m else sp.csr_matrix((0, n))
+        self.GT = self.G.T.tocsr()
         lb = np.asarray(lb, dtype=float)
         ub = np.asarray(ub, dtype=float)
         beq = np.asarray(beq, dtype=float)
-        bl = np.concatenate([lb, beq, np.full(m, -np.inf)])
-        bu = np.concatenate([ub, beq, np.asarray(b, dtype=float)])
-        is_eq = np.zeros(n + p + m, dtype=bool)
-        is_eq[n : n + p] = True
-        is_eq[:n] = np.isfinite(lb) & (lb == ub)
-        return cls(H=H, M=sp.csr_matrix(M, dtype=float), G=G, bl=bl, bu=bu, is_eq=is_eq)
+        self.bl = np.concatenate([lb, beq, np.full(self.m, -np.inf)])
+        self.bu = np.concatenate([ub, beq, np.asarray(b, dtype=float)])
+        self.is_eq = np.zeros(self.n_rows, dtype=bool)
+        self.is_eq[n : n + self.p] = True
+        self.is_eq[:n] = np.isfinite(lb) & (lb == ub)
+        self.set_hessian(H)
+        self.M = sp.csr_matrix(M, dtype=float)
+        self.MT = self.M.T.tocsr()
+        self._MT_dense: np.ndarray | None = None
+        Gc = self.G.tocoo()
+        self._G_coo = (Gc.row.astype(np.int64), Gc.col.astype(np.int64), Gc.data)
 
-    @property
-    def n(self) -> int:
-        """Number of variables."""
-        return int(self.H.shape[0])
+    def set_hessian(self, H: sp.spmatrix) -> None:
+        """Replace the Hessian (same constraints), e.g. by ADMM's augmented one."""
+        self.H = sp.csr_matrix(H, dtype=float)
+        Hc = self.H.tocoo()
+        self._H_coo = (Hc.row.astype(np.int64), Hc.col.astype(np.int64), Hc.data)
+
+    def with_hessian(self, H: sp.spmatrix) -> LocalQP:
+        """A copy sharing the constraints, with another Hessian."""
+        other = object.__new__(LocalQP)
+        other.__dict__.update(self.__dict__)
+        other.set_hessian(H)
+        return other
 
     @property
     def n_rows(self) -> int:
         """Number of stacked rows."""
         return int(self.bl.shape[0])
 
-    def with_hessian(self, H: sp.spmatrix) -> LocalQP:
-        """The same constraints with another Hessian (e.g. ADMM's augmented one)."""
-        return LocalQP(sp.csr_matrix(H), self.M, self.G, self.bl, self.bu, self.is_eq)
+    @property
+    def MT_dense(self) -> np.ndarray:
+        """``M'`` as a dense ``(n, t)`` array (built on first use)."""
+        if self._MT_dense is None:
+            self._MT_dense = self.M.T.toarray()
+        return self._MT_dense
 
     def rows_times(self, x: np.ndarray) -> np.ndarray:
         """Stacked ``C x = [x; G x]``."""
@@ -335,11 +349,10 @@ class LocalQP:
 
     def transpose_times(self, mu: np.ndarray) -> np.ndarray:
         """``C' mu`` for stacked multipliers ``mu``."""
-        n = self.n
-        return mu[:n] + self.G.T @ mu[n:]
+        return mu[: self.n] + self.GT @ mu[self.n :]
 
     def always_active(self) -> np.ndarray:
-        """Rows active in every feasible point: equalities and fixed variables."""
+        """Rows active at every feasible point: equalities and fixed variables."""
         return np.flatnonzero(self.is_eq)
 
 
@@ -357,8 +370,8 @@ class ActiveSetKKT:
 
     Raises
     ------
-    SingularActiveSet
-        If the active rows are linearly dependent on the free variables.
+    SingularActiveSetError
+        If the active rows are linearly dependent.
     """
 
     def __init__(self, qp: LocalQP, active: np.ndarray, upper: np.ndarray) -> None:
@@ -373,51 +386,59 @@ class ActiveSetKKT:
         free = np.ones(n, dtype=bool)
         free[self.F] = False
         self.fi = np.flatnonzero(free)
-        self.nf = self.fi.size
-        self.w = self.gen.size
-        H_f = qp.H[self.fi]
-        H_F = qp.H[self.F]
-        self.Hff = H_f[:, self.fi].tocsc()
-        self.HfF = H_f[:, self.F].tocsr()
-        self.HFf = H_F[:, self.fi].tocsr()
-        self.HFF = H_F[:, self.F].tocsr()
-        Gw = qp.G[self.gen]
-        self.Gf = Gw[:, self.fi].tocsr()
-        self.GF = Gw[:, self.F].tocsr()
+        self.nf = int(self.fi.size)
+        self.w = int(self.gen.size)
+        # x with the fixed variables at their bounds and zeros elsewhere
+        self.x_fixed = np.zeros(n)
+        self.x_fixed[self.F] = self.xF
         gen_rows = n + self.gen
-        self.hG = np.where(self.upper[~bmask], qp.bu[gen_rows], qp.bl[gen_rows]) - self.GF @ self.xF
-        self._factor()
+        h = np.where(self.upper[~bmask], qp.bu[gen_rows], qp.bl[gen_rows])
+        self.hG = h - (qp.G @ self.x_fixed)[self.gen]
+        self._factor(free)
 
-    def _factor(self) -> None:
+    def _factor(self, free: np.ndarray) -> None:
+        qp, n = self.qp, self.qp.n
         nf, w = self.nf, self.w
         size = nf + w
-        self._dense = None
+        self._dense: tuple[np.ndarray, np.ndarray] | None = None
         self._lu = None
         if size == 0:
             return
         if w > nf:
-            raise SingularActiveSet(f"{w} active rows on {nf} free variables")
-        if w:
-            K = sp.bmat([[self.Hff, self.Gf.T], [self.Gf, None]], format="csc")
-        else:
-            K = self.Hff
-        if size <= _DENSE_KKT or K.nnz > _DENSE_FILL * size * size:
-            Kd = K.toarray()
-            lu, piv = sla.lu_factor(Kd, check_finite=False)
+            raise SingularActiveSetError(f"{w} active rows on {nf} free variables")
+        pos = np.full(n, -1, dtype=np.int64)
+        pos[self.fi] = np.arange(nf)
+        row_pos = np.full(qp.G.shape[0], -1, dtype=np.int64)
+        row_pos[self.gen] = nf + np.arange(w)
+        hr, hc, hv = qp._H_coo
+        keep = free[hr] & free[hc]
+        gr, gc, gv = qp._G_coo
+        gkeep = (row_pos[gr] >= 0) & free[gc]
+        gi, gj, gval = row_pos[gr[gkeep]], pos[gc[gkeep]], gv[gkeep]
+        rows = np.concatenate([pos[hr[keep]], gi, gj])
+        cols = np.concatenate([pos[hc[keep]], gj, gi])
+        vals = np.concatenate([hv[keep], gval, gval])
+        if size <= _DENSE_KKT or vals.size > _DENSE_FILL * size * size:
+            K = np.zeros((size, size))
+            np.add.at(K, (rows, cols), vals)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", sla.LinAlgWarning)
+                lu, piv = sla.lu_factor(K, check_finite=False)
             pivots = np.abs(np.diag(lu))
-            scale = max(float(np.max(np.abs(Kd))), 1e-300)
+            scale = max(float(np.max(np.abs(K))), 1e-300)
             if not np.all(pivots > _SINGULAR_PIVOT * scale):
-                raise SingularActiveSet("dependent active rows (dense LU pivot)")
+                raise SingularActiveSetError("dependent active rows (dense LU pivot)")
             self._dense = (lu, piv)
             return
+        K = sp.csc_matrix((vals, (rows, cols)), shape=(size, size))
         try:
-            lu = spla.splu(K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.1)
+            lu = spla.splu(K, permc_spec="COLAMD", diag_pivot_thresh=0.1)
         except RuntimeError as err:  # exactly singular
-            raise SingularActiveSet(str(err)) from err
+            raise SingularActiveSetError(str(err)) from err
         pivots = np.abs(lu.U.diagonal())
-        scale = max(float(np.max(np.abs(K.data))), 1e-300) if K.nnz else 1.0
+        scale = max(float(np.max(np.abs(vals))), 1e-300) if vals.size else 1.0
         if not np.all(pivots > _SINGULAR_PIVOT * scale):
-            raise SingularActiveSet("dependent active rows (sparse LU pivot)")
+            raise SingularActiveSetError("dependent active rows (sparse LU pivot)")
         self._lu = lu
 
     def _solve(self, rhs: np.ndarray) -> np.ndarray:
@@ -431,16 +452,14 @@ class ActiveSetKKT:
     def point(self, f: np.ndarray, lam: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Solution and signed stacked multipliers of the equality-constrained QP at ``lam``."""
         qp, n = self.qp, self.qp.n
-        g = f if lam is None or lam.size == 0 else f + qp.M.T @ lam
-        rhs = np.concatenate([-(g[self.fi] + self.HfF @ self.xF), self.hG])
+        g = f if lam is None or lam.size == 0 else f + qp.MT @ lam
+        rhs = np.concatenate([-(g + qp.H @ self.x_fixed)[self.fi], self.hG])
         sol = self._solve(rhs)
-        x = np.empty(n)
+        x = self.x_fixed.copy()
         x[self.fi] = sol[: self.nf]
-        x[self.F] = self.xF
-        nu = sol[self.nf :]
         mu = np.zeros(qp.n_rows)
-        mu[n + self.gen] = nu
-        mu[self.F] = -(self.HFf @ x[self.fi] + self.HFF @ self.xF + g[self.F] + self.GF.T @ nu)
+        mu[n + self.gen] = sol[self.nf :]
+        mu[self.F] = -(qp.H @ x + g + qp.transpose_times(mu))[self.F]
         return x, mu
 
     def law(self, f: np.ndarray) -> AffineLaw:
@@ -448,33 +467,38 @@ class ActiveSetKKT:
         qp, n = self.qp, self.qp.n
         t = qp.M.shape[0]
         nf, w = self.nf, self.w
-        MT = qp.M.T.tocsr()
-        top = np.empty((nf, t + 1))
-        top[:, :t] = -MT[self.fi].toarray()
-        top[:, t] = -(f[self.fi] + self.HfF @ self.xF)
-        bot = np.zeros((w, t + 1))
-        bot[:, t] = self.hG
-        sol = self._solve(np.vstack([top, bot]))
-        Z, z0 = sol[:nf, :t], sol[:nf, t]
-        UG, uG0 = sol[nf:, :t], sol[nf:, t]
+        MT = qp.MT_dense
+        # Columns of M' that vanish on the free variables give zero columns of X and U_R.
+        cols = np.flatnonzero(np.any(MT[self.fi] != 0.0, axis=0)) if nf else np.zeros(0, int)
+        c = cols.size
+        rhs = np.zeros((nf + w, c + 1))
+        rhs[:nf, :c] = -MT[np.ix_(self.fi, cols)]
+        rhs[:nf, c] = -(f + qp.H @ self.x_fixed)[self.fi]
+        rhs[nf:, c] = self.hG
+        sol = self._solve(rhs)
         X = np.zeros((n, t))
-        X[self.fi] = Z
-        x0 = np.empty(n)
-        x0[self.fi] = z0
-        x0[self.F] = self.xF
-        MF = MT[self.F].toarray()
-        GFt = self.GF.T.tocsr()
-        UF = -(self.HFf @ Z + MF + GFt @ UG)
-        uF0 = -(self.HFf @ z0 + self.HFF @ self.xF + f[self.F] + GFt @ uG0)
-        U = np.vstack([UF, UG])
-        u0 = np.concatenate([uF0, uG0])
+        X[np.ix_(self.fi, cols)] = sol[:nf, :c]
+        x0 = self.x_fixed.copy()
+        x0[self.fi] = sol[:nf, c]
+        UR = np.zeros((qp.G.shape[0], t))
+        UR[np.ix_(self.gen, cols)] = sol[nf:, :c]
+        uR0 = np.zeros(qp.G.shape[0])
+        uR0[self.gen] = sol[nf:, c]
+        # stationarity rows of the fixed variables give their multipliers
+        UF = -(qp.H[self.F] @ X + MT[self.F] + qp.GT[self.F] @ UR)
+        uF0 = -(qp.H[self.F] @ x0 + f[self.F] + qp.GT[self.F] @ uR0)
+        U = np.vstack([UF, UR[self.gen]])
+        u0 = np.concatenate([uF0, uR0[self.gen]])
         return AffineLaw(X=X, x0=x0, active=self.active, U=U, u0=u0)
 
 
-def kkt_piece(
-    kkt: ActiveSetKKT, f: np.ndarray, tol: float
-) -> tuple[PieceData, bool]:
+def kkt_piece(kkt: ActiveSetKKT, f: np.ndarray, tol: float) -> tuple[PieceData, bool]:
     """The dual piece of a factorized active set (sparse counterpart of :func:`build_piece`).
+
+    Region rows come only from constraints that can change with lambda: the
+    bounds of the free variables, the general rows outside the active set and
+    the multipliers of the active inequalities; rows that do not depend on
+    lambda are dropped after checking that they hold.
 
     Parameters
     ----------
@@ -483,33 +507,32 @@ def kkt_piece(
     f : (n,) ndarray
         Linear cost (without the lambda term).
     tol : float
-        Tolerance of the consistency test of the region rows that do not depend on
-        ``lam`` (they must hold: ``k >= -tol (1 + |bound|)``).
+        Tolerance of the lambda-independent rows: they must satisfy
+        ``k >= -tol (1 + |bound|)``.
 
     Returns
     -------
     piece : PieceData
     consistent : bool
-        Whether every lambda-independent region row holds. A piece whose constant rows
-        fail is empty (the active set is not optimal for any lambda).
+        Whether every lambda-independent region row holds (if not, the active
+        set is optimal for no lambda and the piece must not be used).
     """
     qp, n = kkt.qp, kkt.qp.n
     law = kkt.law(f)
     X, x0 = law.X, law.x0
     fi = kkt.fi
-    Z = X[fi]
     Q = qp.M @ X
     Q = 0.5 * (Q + Q.T)
     q = qp.M @ x0
     c = float(0.5 * x0 @ (qp.H @ x0) + f @ x0)
 
-    # inactive rows: free-variable bounds, then general rows outside the active set (stacked order)
+    # inactive rows in stacked order: free-variable bounds, then general rows
     inactive_gen = np.ones(qp.G.shape[0], dtype=bool)
     inactive_gen[kkt.gen] = False
     ig = np.flatnonzero(inactive_gen)
-    Gi = qp.G[ig]
-    CX = np.vstack([Z, Gi[:, fi] @ Z]) if ig.size else Z
-    Cx0 = np.concatenate([x0[fi], Gi @ x0])
+    GX = qp.G[ig] @ X if ig.size else np.zeros((0, X.shape[1]))
+    CX = np.vstack([X[fi], GX])
+    Cx0 = np.concatenate([x0[fi], qp.G[ig] @ x0 if ig.size else np.zeros(0)])
     rows = np.concatenate([fi, n + ig])
     bu, bl = qp.bu[rows], qp.bl[rows]
     up = np.isfinite(bu)
@@ -518,13 +541,16 @@ def kkt_piece(
     up_act = act_ineq & kkt.upper
     lo_act = act_ineq & ~kkt.upper
     region_H = np.vstack([CX[up], -CX[lo], -law.U[up_act], law.U[lo_act]])
-    region_k = np.concatenate([bu[up] - Cx0[up], Cx0[lo] - bl[lo], law.u0[up_act], -law.u0[lo_act]])
-    bound_scale = np.concatenate([bu[up], bl[lo], np.zeros(int(up_act.sum() + lo_act.sum()))])
-    norms = np.linalg.norm(region_H, axis=1)
+    region_k = np.concatenate(
+        [bu[up] - Cx0[up], Cx0[lo] - bl[lo], law.u0[up_act], -law.u0[lo_act]]
+    )
+    bound_scale = np.concatenate(
+        [np.abs(bu[up]), np.abs(bl[lo]), np.zeros(int(up_act.sum() + lo_act.sum()))]
+    )
+    norms = np.sqrt(np.einsum("ij,ij->i", region_H, region_H))
     coef_scale = max(1.0, float(np.max(norms))) if norms.size else 1.0
     keep = norms > 1e-12 * coef_scale
-    const_k = region_k[~keep]
-    consistent = bool(np.all(const_k >= -tol * (1.0 + np.abs(bound_scale[~keep]))))
+    consistent = bool(np.all(region_k[~keep] >= -tol * (1.0 + bound_scale[~keep])))
     region_H = region_H[keep] / norms[keep, None]
     region_k = region_k[keep] / norms[keep]
     piece = PieceData(Q=Q, q=q, c=c, region_H=region_H, region_k=region_k, law=law)
@@ -547,7 +573,7 @@ def kkt_violations(
     upper: np.ndarray,
     primal_tol: float,
     dual_tol: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Rows that violate optimality of an equality-constrained solution.
 
     Parameters
@@ -571,12 +597,75 @@ def kkt_violations(
         Inactive rows above their upper / below their lower bound.
     wrong_sign : (r,) bool ndarray
         Active inequality rows whose multiplier has the wrong sign.
+    violation : (r,) ndarray
+        Size of each primal violation, relative to ``1 + |bound|`` (0 elsewhere).
     """
     Cx = qp.rows_times(x)
     with np.errstate(invalid="ignore"):
-        above = ~in_active & (Cx - qp.bu > primal_tol * (1.0 + np.abs(qp.bu)))
-        below = ~in_active & (qp.bl - Cx > primal_tol * (1.0 + np.abs(qp.bl)))
+        over = (Cx - qp.bu) / (1.0 + np.abs(qp.bu))
+        under = (qp.bl - Cx) / (1.0 + np.abs(qp.bl))
+    over = np.where(np.isfinite(qp.bu), over, -np.inf)
+    under = np.where(np.isfinite(qp.bl), under, -np.inf)
+    above = ~in_active & (over > primal_tol)
+    below = ~in_active & (under > primal_tol)
     mu_tol = dual_tol * (1.0 + float(np.max(np.abs(mu), initial=0.0)))
     ineq = in_active & ~qp.is_eq
     wrong = ineq & ((upper & (mu < -mu_tol)) | (~upper & (mu > mu_tol)))
-    return above, below, wrong
+    violation = np.where(above, over, 0.0) + np.where(below, under, 0.0)
+    return above, below, wrong, violation
+
+
+def independent_additions(
+    qp: LocalQP, active: np.ndarray, candidates: np.ndarray, tol: float
+) -> np.ndarray:
+    """Candidates that can join an independent active set, greedily in the given order.
+
+    Parameters
+    ----------
+    qp : LocalQP
+        The local problem.
+    active : (w,) int ndarray
+        Stacked indices of a linearly independent active set (kept whole).
+    candidates : (c,) int ndarray
+        Stacked indices of rows to add, in priority order.
+    tol : float
+        A candidate is dependent when the part of its row orthogonal to the
+        active rows and to the accepted candidates is below ``tol`` times its norm.
+
+    Returns
+    -------
+    ndarray
+        The accepted candidates (a subsequence of ``candidates``).
+    """
+    n = qp.n
+    F = active[active < n]
+    gen = active[active >= n] - n
+    free = np.ones(n, dtype=bool)
+    free[F] = False
+    fi = np.flatnonzero(free)
+    nf = fi.size
+    pos = np.full(n, -1, dtype=int)
+    pos[fi] = np.arange(nf)
+    # rows restricted to the free variables (the fixed ones are spanned by their bounds)
+    basis = qp.G[gen][:, fi].toarray().T if gen.size else np.zeros((nf, 0))
+    if basis.shape[1]:
+        basis = sla.qr(basis, mode="economic", check_finite=False)[0]
+    V = np.zeros((nf, candidates.size))
+    bounds = candidates < n
+    V[pos[candidates[bounds]], np.flatnonzero(bounds)] = 1.0
+    general = np.flatnonzero(~bounds)
+    if general.size:
+        V[:, general] = qp.G[candidates[general] - n][:, fi].toarray().T
+    norms = np.linalg.norm(V, axis=0)
+    V = V - basis @ (basis.T @ V)
+    accepted: list[int] = []
+    extra = np.zeros((nf, 0))
+    for j in range(candidates.size):
+        v = V[:, j]
+        for _ in range(2):
+            v = v - extra @ (extra.T @ v)
+        size = float(np.linalg.norm(v))
+        if size > tol * max(norms[j], 1e-300):
+            accepted.append(j)
+            extra = np.column_stack([extra, v / size])
+    return candidates[np.asarray(accepted, dtype=int)]

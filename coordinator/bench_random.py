@@ -42,7 +42,8 @@ def _row(result: SolveResult, reference: SolveResult) -> dict[str, Any]:
     dx = None
     if result.x and reference.x:
         dx = max(
-            float(np.max(np.abs(a - b), initial=0.0)) / (1.0 + float(np.max(np.abs(b), initial=0.0)))
+            float(np.max(np.abs(a - b), initial=0.0))
+            / (1.0 + float(np.max(np.abs(b), initial=0.0)))
             for a, b in zip(result.x, reference.x, strict=True)
         )
     return {
@@ -93,8 +94,8 @@ def run_random_bench(
     Returns
     -------
     dict
-        ``{"machine": ..., "cases": [{"subsystems", "size", "coupling", "variables", "methods": {...},
-        "ratios": {...}}]}``.
+        ``{"machine": ..., "cases": [{"subsystems", "size", "coupling", "variables",
+        "methods": {...}, "ratios": {...}}]}``.
     """
     cases = []
     jobs = [(s, m) for s in subsystems for m in methods]
@@ -123,7 +124,9 @@ def run_random_bench(
             }
         )
     bar.close()
-    return {"machine": machine_description(), "seed": seed, "kind": kind, "tol": tol, "cases": cases}
+    return {
+        "machine": machine_description(), "seed": seed, "kind": kind, "tol": tol, "cases": cases
+    }
 
 
 def _ratios(rows: dict[str, Any]) -> dict[str, float | None]:
@@ -159,7 +162,9 @@ def format_table(report: dict[str, Any]) -> str:
         parts = [f"{k}={v:.2f}" for k, v in r.items() if v is not None]
         lines.append("     ratios: " + ", ".join(parts))
     m = report["machine"]
-    lines.append(f"machine: {m['processor']}, {m['cpus']} cpus, {m['platform']}, Python {m['python']}")
+    lines.append(
+        f"machine: {m['processor']}, {m['cpus']} cpus, {m['platform']}, Python {m['python']}"
+    )
     return "\n".join(lines)
 
 

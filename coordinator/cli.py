@@ -71,7 +71,8 @@ def _cmd_solve(args: argparse.Namespace) -> int:
         print(f"status:            {result.status}")
         if result.objective is not None:
             print(f"objective:         {result.objective:.10g}")
-        print(f"iterations:        {result.iterations} ({result.effective_iterations:.2f} effective)")
+        effective = result.effective_iterations
+        print(f"iterations:        {result.iterations} ({effective:.2f} effective)")
         print(f"solve time:        {result.solve_time_s:.4f} s")
         print(f"coupling residual: {result.coupling_residual:.3e}")
         if result.message:

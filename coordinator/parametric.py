@@ -41,8 +41,11 @@ class ParametricSettings:
         the exact test fails only by rounding.
     armijo : float
         Sufficient-increase constant of the line search.
-    hessian_reg : float
-        Relative regularization of the dual Hessian (singular directions only matter).
+    hessian_reg, max_hessian_reg : float
+        Floor and ceiling of the relative regularization of the dual Hessian; in
+        between it equals the scaled coupling residual.
+    max_free_steps : int
+        Consecutive steps taken inside all regions (no agent asked) before a line search.
     max_prox_rounds : int
         Proximal re-centring rounds when some agent's Hessian is singular.
     prox_tol : float
@@ -59,6 +62,8 @@ class ParametricSettings:
     gradient_tol: float = 1e-10
     armijo: float = 1e-4
     hessian_reg: float = 1e-9
+    max_hessian_reg: float = 1e-2
+    max_free_steps: int = 50
     max_prox_rounds: int = 100
     prox_tol: float = 1e-10
     divergence_bound: float = 1e12
@@ -148,6 +153,7 @@ class ParametricCoordinator:
         s = self.settings
         model = self.model
         self._ensure(lam, counters)
+        free_steps = 0
         while True:
             t0 = time.perf_counter()
             grad = model.gradient(lam)
@@ -166,7 +172,11 @@ class ParametricCoordinator:
                 counters.termination = "coupling_residual"
                 return lam
             neg_hess = model.negative_hessian()
-            d = newton_direction(neg_hess, grad, s.hessian_reg)
+            # Levenberg-Marquardt-style damping that vanishes with the residual: far from
+            # the optimum it tames the directions without curvature, near it the step is
+            # Newton's (and the final one is exact up to the floor).
+            reg = min(s.max_hessian_reg, max(s.hessian_reg, residual / self._grad_scale))
+            d = newton_direction(neg_hess, grad, reg)
             slope = float(grad @ d)
             if not slope > 0.0:
                 # Rounding in a nearly singular system destroyed ascent: fall back to the
@@ -185,11 +195,20 @@ class ParametricCoordinator:
                     counters.coordinator_time_s += time.perf_counter() - t0
                     counters.termination = "exact_newton_step"
                     return candidate
-                if np.isinf(t_max) and slope > 0 and abs(curvature) <= 1e-9 * abs(slope):
+                linear = abs(curvature) <= 1e-9 * abs(slope)
+                if np.isinf(t_max) and slope > 0 and linear:
                     raise _InfeasibleError(
                         "the dual increases without bound along a ray inside every "
                         "agent's region (coupling constraints cannot be met)"
                     )
+                if not linear and free_steps < s.max_free_steps:
+                    # The model is exact along the whole damped step and increases on it:
+                    # take it without asking any agent.
+                    counters.coordinator_time_s += time.perf_counter() - t0
+                    lam = candidate
+                    free_steps += 1
+                    continue
+            free_steps = 0
             counters.coordinator_time_s += time.perf_counter() - t0
             lam = self._line_search(lam, d, value, slope, curvature, t_max, counters)
             if np.max(np.abs(lam)) > s.divergence_bound:

@@ -163,7 +163,7 @@ class PieceMsg(BaseModel):
     Q: Array
     q: Array
     c: float
-    region_H: Array  # noqa: N815 - same name as DualPiece.region_H
+    region_H: Array
     region_k: Array
     lam: Array
     active_set: Array

@@ -136,7 +136,7 @@ class CoupledProblem:
 
     @property
     def n_constraints(self) -> int:
-        """Total number of constraint rows: local inequalities, equalities, finite bounds, coupling."""
+        """Constraint rows: local inequalities, equalities, finite bounds and coupling rows."""
         rows = self.n_coupling
         for s in self.subproblems:
             rows += s.n_ineq + s.n_eq

@@ -45,8 +45,8 @@ class LbfgsSettings:
     memory: int = 20
 
 
-class _Stop(Exception):
-    pass
+class _StopError(Exception):
+    """Raised inside the objective to end scipy's loop on our own stopping rule."""
 
 
 def solve_lbfgs(
@@ -87,7 +87,7 @@ def solve_lbfgs(
 
     def negative_dual(lam: np.ndarray) -> tuple[float, np.ndarray]:
         if state["rounds"] >= s.max_iterations:
-            raise _Stop
+            raise _StopError
         points: dict[str, DualPoint] = transport.call(
             "point", {name: (lam[rows[name]],) for name in names}
         )
@@ -103,7 +103,7 @@ def solve_lbfgs(
         xs = [points[name].x for name in names]
         if residual <= tol_abs or (primal_stop is not None and primal_stop(xs)):
             state.update(points=points, lam=lam.copy(), residual=residual, converged=True)
-            raise _Stop
+            raise _StopError
         return -value, -grad
 
     x0 = np.zeros_like(n) if lam0 is None else np.asarray(lam0, dtype=float)
@@ -123,7 +123,7 @@ def solve_lbfgs(
             },
         )
         message = f"L-BFGS-B stopped: {res.message}"
-    except _Stop:
+    except _StopError:
         pass
     except AgentError as err:
         status = "infeasible" if err.kind == "infeasible" else "error"
