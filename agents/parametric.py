@@ -430,6 +430,9 @@ class ActiveSetKKT:
                 raise SingularActiveSetError("dependent active rows (dense LU pivot)")
             self._dense = (lu, piv)
             return
+        if w and np.bincount(gi - nf, minlength=w).min() == 0:
+            # An active row without free variables: dependent (SuperLU must not see it).
+            raise SingularActiveSetError("an active row has no free variable")
         K = sp.csc_matrix((vals, (rows, cols)), shape=(size, size))
         try:
             lu = spla.splu(K, permc_spec="COLAMD", diag_pivot_thresh=0.1)

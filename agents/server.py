@@ -29,6 +29,7 @@ import numpy as np
 
 from agents.errors import AgentError
 from agents.local_agent import AgentSettings, LocalAgent
+from agents.support import coupling_support
 from protocol import keys
 from protocol.bus.base import Bus, Declaration, PeriodicPublisher, ReplyCache
 from protocol.codec import CodecLimits, ProtocolError
@@ -57,6 +58,7 @@ from protocol.messages import (
     SolveRequest,
     SubproblemSummary,
     UpdateRequest,
+    ValueReply,
     decode_message,
     encode_message,
 )
@@ -325,6 +327,11 @@ class AgentServer:
                 raise ProtocolError("augmented request needs target and rho", "target")
             point = agent.augmented(np.asarray(msg.target, dtype=float), float(msg.rho))
             return PointReply(request_id=rid, point=point_to_msg(point))
+        if method == "support":
+            if msg.lam is None:
+                raise ProtocolError("support request without direction", "lam")
+            value = coupling_support(agent.subproblem, agent.rows, np.asarray(msg.lam, dtype=float))
+            return ValueReply(request_id=rid, value=value)
         return RecenterReply(request_id=rid, step=float(agent.recenter()))
 
     # -- lifetime ------------------------------------------------------------------------

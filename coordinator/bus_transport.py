@@ -50,6 +50,7 @@ from protocol.messages import (
     RecenterReply,
     SolveRequest,
     UpdateRequest,
+    ValueReply,
     VectorUpdate,
     decode_message,
     encode_message,
@@ -73,6 +74,7 @@ _REPLY_TYPES: dict[str, type[Message]] = {
     "augmented": PointReply,
     "primal": PrimalReply,
     "recenter": RecenterReply,
+    "support": ValueReply,
 }
 
 
@@ -219,7 +221,7 @@ class BusTransport(AgentTransport):
         with self._lock:
             rid = next(self._ids)
         fields: dict[str, Any] = {}
-        if method in ("piece", "point", "primal"):
+        if method in ("piece", "point", "primal", "support"):
             (lam,) = args
             fields["lam"] = np.asarray(lam, dtype=float)
         elif method == "augmented":
@@ -282,6 +284,8 @@ class BusTransport(AgentTransport):
             return point_from_msg(reply.point)
         if isinstance(reply, PrimalReply):
             return primal_from_msg(reply.report)
+        if isinstance(reply, ValueReply):
+            return float(reply.value)
         assert isinstance(reply, RecenterReply)
         return float(reply.step)
 

@@ -46,6 +46,9 @@ class ParametricSettings:
         between it equals the scaled coupling residual.
     max_free_steps : int
         Consecutive steps taken inside all regions (no agent asked) before a line search.
+    certificate_every : int
+        While the coupling residual stalls, ask the agents for an infeasibility
+        certificate (support values) every this many Newton steps.
     max_prox_rounds : int
         Proximal re-centring rounds when some agent's Hessian is singular.
     prox_tol : float
@@ -64,6 +67,7 @@ class ParametricSettings:
     hessian_reg: float = 1e-9
     max_hessian_reg: float = 1e-2
     max_free_steps: int = 50
+    certificate_every: int = 10
     max_prox_rounds: int = 100
     prox_tol: float = 1e-10
     divergence_bound: float = 1e12
@@ -125,6 +129,7 @@ class ParametricCoordinator:
         self.progress = progress
         self._grad_scale = 1.0 + float(np.max(np.abs(self.n), initial=0.0))
         self._last_step = 0.0
+        self._farkas_direction: np.ndarray | None = None
 
     # -- agent rounds -------------------------------------------------------------
 
@@ -154,6 +159,7 @@ class ParametricCoordinator:
         model = self.model
         self._ensure(lam, counters)
         free_steps = 0
+        best_residual, stalled = np.inf, 0
         while True:
             t0 = time.perf_counter()
             grad = model.gradient(lam)
@@ -176,6 +182,17 @@ class ParametricCoordinator:
             # the optimum it tames the directions without curvature, near it the step is
             # Newton's (and the final one is exact up to the floor).
             reg = min(s.max_hessian_reg, max(s.hessian_reg, residual / self._grad_scale))
+            if residual < 0.99 * best_residual:
+                best_residual, stalled = residual, 0
+            else:
+                stalled += 1
+            if stalled and stalled % s.certificate_every == 0:
+                self._certify_infeasible(lam, grad, counters)
+            if stalled >= 3:
+                # The residual stalls where the dual is (locally) linear, e.g. when the
+                # coupling cannot be met: the lightly damped step follows the linear
+                # directions to the next kink or certifies an unbounded ray.
+                reg = s.hessian_reg
             d = newton_direction(neg_hess, grad, reg)
             slope = float(grad @ d)
             if not slope > 0.0:
@@ -215,6 +232,35 @@ class ParametricCoordinator:
                 raise _InfeasibleError(
                     f"coupling multipliers exceed {s.divergence_bound:g}: the dual is "
                     "unbounded, the coupling constraints cannot be met"
+                )
+
+    def _certify_infeasible(self, lam: np.ndarray, grad: np.ndarray, counters: _Counters) -> None:
+        """Ask the agents for support values; raise if they prove the coupling infeasible.
+
+        With ``h_i(y) = min {y' M_i x : x in C_i}``, a direction ``y`` with
+        ``sum_i h_i(y) > y'n`` shows that no ``x`` meets ``sum_i M_i x_i = n``.
+        The stalled dual ascent points along such a ``y``: the gradient and the
+        multipliers themselves are tried.
+        """
+        rows = self.model.rows
+        for y in (grad, lam):
+            norm = float(np.max(np.abs(y), initial=0.0))
+            if norm == 0.0:
+                continue
+            y = y / norm
+            values = self.transport.call("support", {name: (y[rows[name]],) for name in self.names})
+            counters.rounds += 1
+            counters.effective += 1.0
+            counters.agent_solves += len(self.names)
+            total = float(sum(values.values()))
+            target = float(y @ self.n)
+            scale = 1.0 + abs(target) + float(sum(abs(v) for v in values.values()))
+            if np.isfinite(total) and total > target + 1e-9 * scale:
+                self._farkas_direction = y
+                raise _InfeasibleError(
+                    "the coupling constraints cannot be met: for the direction y in "
+                    f"info['farkas_direction'], sum_i min y'M_i x_i = {total:.6g} > "
+                    f"y'n = {target:.6g}"
                 )
 
     def _line_search(
@@ -337,6 +383,7 @@ class ParametricCoordinator:
             "agent_wall_s": counters.agent_wall_s,
             "newton_steps": counters.newton_steps,
             "termination": counters.termination,
+            "farkas_direction": self._farkas_direction,
             "trace": counters.trace,
         }
         result = SolveResult(

@@ -18,6 +18,7 @@ Methods an agent serves (the ``method`` argument of :meth:`AgentTransport.call`)
 ``"augmented"`` args ``(target, rho)``   -> DualPoint   (ADMM: min J + rho/2 |M x - target|^2)
 ``"primal"``    args ``(lam,)``          -> PrimalReport
 ``"recenter"``  args ``()``              -> float       (proximal step: max |x - old centre|)
+``"support"``   args ``(y,)``            -> float       (min y'M x over the local set)
 """
 
 from __future__ import annotations
@@ -32,9 +33,10 @@ import numpy as np
 
 from agents.errors import AgentError
 from agents.local_agent import AgentSettings, LocalAgent
+from agents.support import coupling_support
 from protocol.problem import CoupledProblem, Subproblem
 
-AGENT_METHODS = ("piece", "point", "augmented", "primal", "recenter")
+AGENT_METHODS = ("piece", "point", "augmented", "primal", "recenter", "support")
 
 __all__ = [
     "AGENT_METHODS",
@@ -93,6 +95,8 @@ class AgentTransport(ABC):
 def _dispatch(agent: LocalAgent, method: str, args: Sequence[Any]) -> Any:
     if method not in AGENT_METHODS:
         raise AgentError(agent.name, "protocol", f"unknown method {method!r}")
+    if method == "support":
+        return coupling_support(agent.subproblem, agent.rows, *args)
     return getattr(agent, method)(*args)
 
 

@@ -58,7 +58,7 @@ from protocol.codec import (
 PROTOCOL_VERSION = 1
 
 #: Methods an agent serves (same names as :data:`coordinator.transport.AGENT_METHODS`).
-AgentMethod = Literal["piece", "point", "augmented", "primal", "recenter"]
+AgentMethod = Literal["piece", "point", "augmented", "primal", "recenter", "support"]
 
 #: Error kinds carried by :class:`ErrorReply` (those of ``agents.errors.AgentError`` and more).
 ErrorKind = Literal["infeasible", "solver", "timeout", "protocol", "not_assigned", "busy",
@@ -320,6 +320,14 @@ class RecenterReply(Message):
     type: Literal["recenter"] = "recenter"
     request_id: str
     step: float
+
+
+class ValueReply(Message):
+    """Reply to a ``support`` request: one number."""
+
+    type: Literal["value"] = "value"
+    request_id: str
+    value: float
 
 
 class ErrorReply(Message):

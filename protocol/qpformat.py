@@ -342,12 +342,12 @@ def _parse_subproblem(doc: Any, m_doc: Any, pos: int, k: int, binary: bool) -> S
 
     f = _parse_vector(doc["f"], "f", where, None, binary)
     n = f.shape[0]
-    H = _parse_matrix(doc["H"], "H", where, n, n, binary)
+    H = _parse_matrix(doc["H"], "H", where, n, n, binary, "len(f) x len(f)")
     A, b = _parse_block(doc, "A", "b", where, n, binary)
     Aeq, beq = _parse_block(doc, "Aeq", "beq", where, n, binary)
     lb = _parse_bound(doc.get("lb"), "lb", where, n, -np.inf, binary)
     ub = _parse_bound(doc.get("ub"), "ub", where, n, np.inf, binary)
-    M = _parse_matrix(m_doc, "M", where, k, n, binary)
+    M = _parse_matrix(m_doc, "M", where, k, n, binary, "len(coupling.n) x len(f)")
     return make_subproblem(name, H, f, M, A=A, b=b, Aeq=Aeq, beq=beq, lb=lb, ub=ub)
 
 
@@ -361,8 +361,11 @@ def _parse_block(
         raise where.error(f"given without {mat_key!r}", rhs_key)
     if rhs_doc is None:
         raise where.error(f"given without {rhs_key!r}", mat_key)
-    mat = _parse_matrix(mat_doc, mat_key, where, None, n, binary)
-    rhs = _parse_vector(rhs_doc, rhs_key, where, mat.shape[0], binary)
+    # The right-hand side fixes the row count, so a sparse matrix claiming a
+    # huge shape is rejected before anything of that size is allocated.
+    rhs = _parse_vector(rhs_doc, rhs_key, where, None, binary)
+    mat = _parse_matrix(mat_doc, mat_key, where, rhs.shape[0], n, binary,
+                        f"len({rhs_key}) x len(f)")
     return mat, rhs
 
 
@@ -423,9 +426,9 @@ def _parse_bound(
 
 
 def _parse_matrix(
-    value: Any, field: str, where: _Where, rows: int | None, cols: int, binary: bool
+    value: Any, field: str, where: _Where, rows: int, cols: int, binary: bool, rule: str
 ) -> Matrix:
-    shape_text = f"{'?' if rows is None else rows} x {cols}"
+    shape_text = f"{rows} x {cols} ({rule})"
     if isinstance(value, dict):
         if binary and "data" in value:
             mat = _parse_raw(value, field, where)
@@ -433,18 +436,18 @@ def _parse_matrix(
                 raise where.error(f"expected a {shape_text} matrix, got shape {mat.shape}",
                                   field)
         elif "rows" in value or "vals" in value or "cols" in value:
-            mat = _parse_triplet(value, field, where, binary)
+            mat = _parse_triplet(value, field, where, binary, rows, cols, shape_text)
         else:
             raise where.error("expected a list of rows or a sparse triplet object "
                               "{shape, rows, cols, vals}", field)
         got = tuple(mat.shape)
-        if got[1] != cols or (rows is not None and got[0] != rows):
+        if got != (rows, cols):
             raise where.error(f"expected a {shape_text} matrix, got shape {got}", field)
         return mat
     if not isinstance(value, list):
         raise where.error(f"expected a {shape_text} matrix (list of rows), got {_kind(value)}",
                           field)
-    if rows is not None and len(value) != rows:
+    if len(value) != rows:
         raise where.error(f"expected a {shape_text} matrix, got {len(value)} rows", field)
     for i, row in enumerate(value):
         if not isinstance(row, list):
@@ -462,7 +465,8 @@ def _parse_matrix(
     return _to_float_array(value, field, where).reshape(len(value), cols)
 
 
-def _parse_triplet(value: dict, field: str, where: _Where, binary: bool) -> sp.csr_matrix:
+def _parse_triplet(value: dict, field: str, where: _Where, binary: bool, want_rows: int,
+                   want_cols: int, shape_text: str) -> sp.csr_matrix:
     _check_keys(value, _TRIPLET_KEYS, _TRIPLET_KEYS, where, field, inner="sparse triplet")
     shape = value["shape"]
     if (not isinstance(shape, list) or len(shape) != 2
@@ -470,6 +474,8 @@ def _parse_triplet(value: dict, field: str, where: _Where, binary: bool) -> sp.c
         raise where.error(f"sparse 'shape' must be [rows, cols] of non-negative integers, "
                           f"got {shape!r:.60}", field)
     r, c = shape
+    if (r, c) != (want_rows, want_cols):
+        raise where.error(f"expected a {shape_text} matrix, got shape {(r, c)}", field)
     rows = _parse_index_array(value["rows"], "rows", field, where, binary)
     cols = _parse_index_array(value["cols"], "cols", field, where, binary)
     vals = _parse_vector(value["vals"], field, where, None, binary)

@@ -32,7 +32,8 @@ from coordinator.result import SolveResult
 from protocol.problem import CoupledProblem
 
 SOLVERS = ("piqp", "proxsuite", "clarabel")
-# ProxQP and Clarabel expect large finite numbers rather than infinities.
+# Stand-in for infinite row bounds in ProxQP (Clarabel and PIQP rows are built
+# without them).
 _BIG = 1e20
 # First-pass ProxQP infeasibility tolerance (its default), and the iteration
 # budget of the run that confirms an infeasibility verdict (feasible test

@@ -1,0 +1,95 @@
+"""The command line: JSON contract of `paracoord solve`, clear errors, no tracebacks."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from plants.random_qp import random_problem
+from protocol.qpformat import save_problem
+
+pytestmark = pytest.mark.timeout(300)
+
+DATA = Path(__file__).parent / "data"
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "coordinator.cli", *args], capture_output=True, text=True,
+        timeout=240,
+    )
+
+
+@pytest.mark.parametrize("method", ["parametric", "lbfgs", "admm", "centralized"])
+def test_solve_json_has_the_promised_fields(tmp_path, method):
+    path = tmp_path / "p.json"
+    save_problem(random_problem(3, 6, 4, seed=1), path)
+    out = _run("solve", str(path), "--method", method, "--json")
+    assert out.returncode == 0, out.stderr
+    doc = json.loads(out.stdout)
+    for key in ("status", "objective", "x", "lambda", "iterations", "effective_iterations",
+                "solve_time_s", "coupling_residual"):
+        assert key in doc
+    assert doc["status"] == "optimal"
+    assert len(doc["x"]) == 3
+
+
+def test_parametric_and_centralized_agree_through_the_cli(tmp_path):
+    path = tmp_path / "p.msgpack"
+    save_problem(random_problem(4, 8, 5, seed=2), path)
+    par = json.loads(_run("solve", str(path), "--json").stdout)
+    cen = json.loads(_run("solve", str(path), "--method", "centralized", "--json").stdout)
+    assert abs(par["objective"] - cen["objective"]) <= 1e-6 * (1 + abs(cen["objective"]))
+
+
+def test_infeasible_problem_reports_status_and_message(tmp_path):
+    path = tmp_path / "p.json"
+    save_problem(random_problem(3, 6, 4, seed=0, kind="infeasible_coupling"), path)
+    out = _run("solve", str(path), "--json")
+    doc = json.loads(out.stdout)
+    assert doc["status"] == "infeasible"
+    assert doc["message"]
+    assert out.returncode == 1
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ('{"format": "paracoord-qp/2", "subproblems": [], "coupling": {"M": [], "n": []}}',
+         "paracoord-qp/1"),
+        ("{not json", "JSON"),
+        ('{"format": "paracoord-qp/1", "subproblems": [{"name": "a", "H": [[1, 0], [0, 1]],'
+         ' "f": [1, "x"]}], "coupling": {"M": [[[1, 0]]], "n": [0]}}', "'f'"),
+        ('{"format": "paracoord-qp/1", "subproblems": [{"name": "a", "H": [[1, 2], [0, 1]],'
+         ' "f": [1, 1]}], "coupling": {"M": [[[1, 0]]], "n": [0]}}', "symmetric"),
+        ('{"format": "paracoord-qp/1", "subproblems": [{"name": "a", "H": [[-1, 0], [0, 1]],'
+         ' "f": [1, 1]}], "coupling": {"M": [[[1, 0]]], "n": [0]}}', "'H'"),
+        ('{"format": "paracoord-qp/1", "subproblems": [{"name": "a", "H": [[1, 0], [0, 1]],'
+         ' "f": [1, NaN]}], "coupling": {"M": [[[1, 0]]], "n": [0]}}', "'f'"),
+        ('{"format": "paracoord-qp/1", "subproblems": [{"name": "a", "H": [[1, 0], [0, 1]],'
+         ' "f": [1, 1]}], "coupling": {"M": [[[1, 0, 3]]], "n": [0]}}', "'M'"),
+    ],
+)
+def test_bad_input_is_one_clear_line(tmp_path, text, needle):
+    path = tmp_path / "bad.json"
+    path.write_text(text)
+    out = _run("solve", str(path))
+    assert out.returncode == 2
+    assert "Traceback" not in out.stderr
+    assert needle in out.stderr
+    as_json = json.loads(_run("solve", str(path), "--json").stdout)
+    assert as_json["status"] == "error"
+    assert needle in as_json["message"]
+
+
+def test_bench_random_prints_a_table_with_every_method():
+    out = _run("bench", "random", "--subsystems", "3", "--size", "6", "--no-progress", "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    methods = report["cases"][0]["methods"]
+    assert set(methods) == {"centralized", "parametric", "lbfgs", "admm"}
+    assert methods["parametric"]["objective_rel_error"] <= 1e-6

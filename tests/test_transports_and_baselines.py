@@ -1,0 +1,66 @@
+"""Transports give identical answers; the iterative baselines reach their tolerance."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from coordinator.baselines.admm import AdmmSettings, solve_admm
+from coordinator.baselines.lbfgs import LbfgsSettings, solve_lbfgs
+from coordinator.parametric import solve_parametric
+from coordinator.transport import InProcessTransport, ProcessPoolTransport
+from plants.random_qp import random_problem
+from tests.engine_oracle import oracle
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def test_process_pool_gives_the_in_process_iterates():
+    problem = random_problem(6, 12, 8, seed=2)
+    with InProcessTransport(problem) as transport:
+        reference = solve_parametric(transport, problem.n)
+    with ProcessPoolTransport(problem, workers=2) as transport:
+        pooled = solve_parametric(transport, problem.n)
+    assert pooled.iterations == reference.iterations
+    assert pooled.effective_iterations == pytest.approx(reference.effective_iterations)
+    np.testing.assert_allclose(pooled.lam, reference.lam, atol=1e-9)
+    for a, b in zip(pooled.x, reference.x, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_lbfgs_and_admm_reach_the_coupling_tolerance(seed):
+    problem = random_problem(5, 10, 6, seed=seed)
+    reference = oracle(problem)
+    scale = 1 + abs(reference.objective)
+    with InProcessTransport(problem) as transport:
+        lbfgs = solve_lbfgs(transport, problem.n, LbfgsSettings(tol=1e-7))
+    assert lbfgs.status == "optimal"
+    assert lbfgs.coupling_residual <= 1e-7 * (1 + np.max(np.abs(problem.n)))
+    assert abs(lbfgs.objective - reference.objective) <= 1e-4 * scale
+    with InProcessTransport(problem) as transport:
+        admm = solve_admm(transport, problem.n, AdmmSettings(tol=1e-7))
+    assert admm.status == "optimal"
+    assert abs(admm.objective - reference.objective) <= 1e-4 * scale
+
+
+def test_lbfgs_primal_stop_rule_ends_early():
+    problem = random_problem(4, 10, 5, seed=3)
+    reference = oracle(problem)
+    calls = []
+
+    def close_enough(xs):
+        calls.append(1)
+        return max(np.max(np.abs(a - b)) for a, b in zip(xs, reference.x, strict=True)) < 1e-2
+
+    with InProcessTransport(problem) as transport:
+        result = solve_lbfgs(transport, problem.n, primal_stop=close_enough)
+    assert result.status == "optimal"
+    assert len(calls) == result.iterations
+
+
+def test_infeasible_reported_by_every_method():
+    problem = random_problem(3, 8, 4, seed=0, kind="infeasible_local")
+    for solver in (solve_parametric, solve_lbfgs, solve_admm):
+        with InProcessTransport(problem) as transport:
+            assert solver(transport, problem.n).status == "infeasible"
