@@ -114,6 +114,48 @@ def _file_build(args: argparse.Namespace) -> CoupledProblem:
     return load_problem(args.problem)
 
 
+WATER_NETWORKS = ("dwn3", "medium", "barcelona")
+
+
+def _water_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--network", choices=WATER_NETWORKS, default="barcelona",
+                        help="Network (default barcelona).")
+    parser.add_argument("--scale", type=int, default=1,
+                        help="Copies of the Barcelona-size network (default 1).")
+    parser.add_argument("--horizon", type=int, default=24, help="MPC horizon in hours "
+                        "(default 24).")
+    parser.add_argument("--groups", type=int, default=None,
+                        help="Local MPC agents (tank groups; default: one per agent process).")
+    parser.add_argument("--seed", type=int, default=0, help="Network generator seed.")
+
+
+def _water_build(args: argparse.Namespace) -> CoupledProblem:
+    from plants.water import (
+        auto_partition,
+        barcelona_network,
+        build_mpc_problem,
+        dwn3_network,
+        medium_network,
+        scaled_network,
+    )
+
+    if args.scale > 1:
+        net = scaled_network(args.scale, seed=args.seed)
+    elif args.network == "dwn3":
+        net = dwn3_network()
+    elif args.network == "medium":
+        net = medium_network(seed=args.seed)
+    else:
+        net = barcelona_network(seed=args.seed)
+    groups = args.groups or max(2, getattr(args, "agents", 2) or 2)
+    problem, _layout = build_mpc_problem(
+        net, auto_partition(net, groups), None, None, None, horizon=args.horizon
+    )
+    return problem
+
+
+register_family(Family("water", "Water-network MPC QP (plants.water), in tank groups.",
+                       _water_arguments, _water_build))
 register_family(Family("random", "Seeded random decomposable QP (plants.random_qp).",
                        _random_arguments, _random_build))
 register_family(Family("file", "A problem read from a paracoord-qp file.",
