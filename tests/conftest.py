@@ -8,7 +8,7 @@ from hypothesis import HealthCheck, Phase, settings
 
 settings.register_profile(
     "ci",
-    max_examples=int(os.environ.get("PARACOORD_HYPOTHESIS_EXAMPLES", "25")),
+    max_examples=int(os.environ.get("PARACOORD_HYPOTHESIS_EXAMPLES", "60")),
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
     derandomize=True,
