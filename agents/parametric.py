@@ -71,7 +71,7 @@ class PieceData:
     Q: np.ndarray
     q: np.ndarray
     c: float
-    region_H: np.ndarray  # noqa: N815 - the name of DualPiece's field
+    region_H: np.ndarray
     region_k: np.ndarray
     law: AffineLaw
 
