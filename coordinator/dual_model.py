@@ -150,6 +150,7 @@ class DualModel:
         else:
             neg_h = sp.csr_matrix((self.k, self.k))
         self._neg_hessian = neg_h.toarray() if self.k <= SPARSE_THRESHOLD else neg_h.tocsc()
+        self._neg_hessian_abs = abs(self._neg_hessian)
         q = np.zeros(self.k)
         for name, b in current:
             q[self.rows[name]] += b.q
@@ -168,6 +169,12 @@ class DualModel:
         """Dual gradient ``sum_i M_i x_i(lam) - n`` (the coupling residual)."""
         self._assemble()
         return -(self._neg_hessian @ lam) + self._q - self.n
+
+    def term_scale(self, lam: np.ndarray) -> float:
+        """Size of the terms summed into the gradient: its rounding level is ``eps`` times this."""
+        self._assemble()
+        terms = self._neg_hessian_abs @ np.abs(lam) + np.abs(self._q)
+        return float(np.max(terms, initial=0.0))
 
     def negative_hessian(self) -> np.ndarray | sp.csc_matrix:
         """``-sum_i Q_i`` scattered to global rows (positive semidefinite)."""

@@ -46,6 +46,8 @@ class ParametricSettings:
         between it equals the scaled coupling residual.
     max_free_steps : int
         Consecutive steps taken inside all regions (no agent asked) before a line search.
+    radius_growth : float
+        Growth of the trust radius (the first trial's reach) after a first-trial success.
     certificate_every : int
         While the coupling residual stalls, ask the agents for an infeasibility
         certificate (support values) every this many Newton steps.
@@ -68,6 +70,7 @@ class ParametricSettings:
     max_hessian_reg: float = 1e-2
     max_free_steps: int = 50
     certificate_every: int = 10
+    radius_growth: float = 4.0
     max_prox_rounds: int = 100
     prox_tol: float = 1e-10
     divergence_bound: float = 1e12
@@ -129,6 +132,7 @@ class ParametricCoordinator:
         self.progress = progress
         self._grad_scale = 1.0 + float(np.max(np.abs(self.n), initial=0.0))
         self._last_step = 0.0
+        self._radius: float | None = None
         self._farkas_direction: np.ndarray | None = None
 
     # -- agent rounds -------------------------------------------------------------
@@ -165,6 +169,10 @@ class ParametricCoordinator:
             grad = model.gradient(lam)
             value = model.value(lam)
             residual = float(np.max(np.abs(grad), initial=0.0))
+            # Relative to n and to the agents' contributions (flows of 1e3 m3/h carry
+            # rounding of 1e-13 * 1e3 however small n is).
+            scale = self._grad_scale + model.term_scale(lam)
+            tol_abs = s.gradient_tol * scale
             counters.trace.append(
                 {"iteration": counters.rounds, "dual": value, "residual": residual}
             )
@@ -173,7 +181,7 @@ class ParametricCoordinator:
                     {"iteration": counters.rounds, "dual": value, "residual": residual,
                      "effective": counters.effective}
                 )
-            if residual <= s.gradient_tol * self._grad_scale:
+            if residual <= tol_abs:
                 counters.coordinator_time_s += time.perf_counter() - t0
                 counters.termination = "coupling_residual"
                 return lam
@@ -181,7 +189,7 @@ class ParametricCoordinator:
             # Levenberg-Marquardt-style damping that vanishes with the residual: far from
             # the optimum it tames the directions without curvature, near it the step is
             # Newton's (and the final one is exact up to the floor).
-            reg = min(s.max_hessian_reg, max(s.hessian_reg, residual / self._grad_scale))
+            reg = min(s.max_hessian_reg, max(s.hessian_reg, residual / scale))
             if residual < 0.99 * best_residual:
                 best_residual, stalled = residual, 0
             else:
@@ -208,7 +216,7 @@ class ParametricCoordinator:
             if t_max >= 1.0:
                 candidate = lam + d
                 cand_grad = model.gradient(candidate)
-                if np.max(np.abs(cand_grad)) <= s.gradient_tol * self._grad_scale:
+                if np.max(np.abs(cand_grad)) <= tol_abs:
                     counters.coordinator_time_s += time.perf_counter() - t0
                     counters.termination = "exact_newton_step"
                     return candidate
@@ -283,11 +291,16 @@ class ParametricCoordinator:
         t = 1.0 if t_max < 1.0 else min(t_max, 1e6)
         # Regularized null directions can make d enormous: the first trial stays within
         # a bounded distance so that agents are not asked at absurd prices.
+        # A trust radius from the last accepted step: where the pieces change fast, the
+        # Newton step of the current piece overshoots, and every rejected trial costs a round.
         lam_size = float(np.max(np.abs(lam), initial=0.0))
         reach = s.max_trial_ratio * (1.0 + lam_size + self._last_step)
+        if self._radius is not None:
+            reach = min(reach, self._radius)
         d_norm = float(np.max(np.abs(d), initial=0.0))
         if t * d_norm > reach:
             t = max(reach / d_norm, lo * (1.0 + 1e-6))
+        first = True
         # Slope at the end of the exact segment [0, lo] of the current model.
         lo_slope = slope + lo * curvature
         for _ in range(60):
@@ -295,7 +308,10 @@ class ParametricCoordinator:
             self._ensure(trial, counters)
             if model.value(trial) >= value + s.armijo * t * slope:
                 self._last_step = t * d_norm
+                grow = s.radius_growth if first else 1.0
+                self._radius = grow * self._last_step
                 return trial
+            first = False
             trial_slope = float(model.gradient(trial) @ d)
             if lo_slope > trial_slope:
                 t_new = lo + lo_slope * (t - lo) / (lo_slope - trial_slope)
@@ -309,6 +325,7 @@ class ParametricCoordinator:
         t = lo * (1.0 - 1e-9) if lo > 0 else 1e-9
         trial = lam + t * d
         self._last_step = t * d_norm
+        self._radius = self._last_step
         self._ensure(trial, counters)
         return trial
 
