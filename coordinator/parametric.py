@@ -48,6 +48,9 @@ class ParametricSettings:
         Consecutive steps taken inside all regions (no agent asked) before a line search.
     radius_growth : float
         Growth of the trust radius (the first trial's reach) after a first-trial success.
+    light_damping_every : int
+        While the coupling residual stalls, every this many steps use the floor
+        damping (follows directions without curvature to the next kink).
     certificate_every : int
         While the coupling residual stalls, ask the agents for an infeasibility
         certificate (support values) every this many Newton steps.
@@ -71,8 +74,9 @@ class ParametricSettings:
     max_free_steps: int = 50
     certificate_every: int = 10
     radius_growth: float = 4.0
+    light_damping_every: int = 5
     max_prox_rounds: int = 100
-    prox_tol: float = 1e-10
+    prox_tol: float = 1e-8
     divergence_bound: float = 1e12
     max_trial_ratio: float = 10.0
 
@@ -196,7 +200,7 @@ class ParametricCoordinator:
                 stalled += 1
             if stalled and stalled % s.certificate_every == 0:
                 self._certify_infeasible(lam, grad, counters)
-            if stalled >= 3:
+            if stalled and stalled % s.light_damping_every == 0:
                 # The residual stalls where the dual is (locally) linear, e.g. when the
                 # coupling cannot be met: the lightly damped step follows the linear
                 # directions to the next kink or certifies an unbounded ray.
