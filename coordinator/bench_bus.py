@@ -60,6 +60,12 @@ def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--coupling", type=int, default=200,
                         help="Coupling rows (default 200).")
     parser.add_argument("--seed", type=int, default=0, help="Seed (default 0).")
+    parser.add_argument("--network", choices=("random", "dwn3", "medium", "barcelona"),
+                        default="random",
+                        help="End-to-end problem: random (default) or a water-network MPC QP "
+                        "in --subsystems tank groups.")
+    parser.add_argument("--horizon", type=int, default=10,
+                        help="MPC horizon of a water problem (default 10 h).")
     parser.add_argument("--agents", type=int, default=None,
                         help="Agent processes of the end-to-end solve (default: one per "
                         "subproblem).")
@@ -121,6 +127,8 @@ def run_bench(
     max_seconds: float = 30.0,
     skip_solve: bool = False,
     status: Any = None,
+    network: str = "random",
+    horizon: int = 10,
 ) -> dict[str, Any]:
     """Run the benchmark; returns the JSON-ready result."""
     from coordinator.launcher import LaunchError, ProcessGroup
@@ -203,7 +211,8 @@ def run_bench(
                 })
                 if not skip_solve:
                     out.update(_end_to_end(bus, deployment, endpoint, group, subsystems, size,
-                                           coupling, seed, agents, parent, status))
+                                           coupling, seed, agents, parent, status, network,
+                                           horizon))
         finally:
             group.stop()
     out["machine"] = {"cpus": os.cpu_count(), "python": platform.python_version(),
@@ -239,16 +248,24 @@ def _wait_alive(bus: Any, deployment: str, ids: list[str], group: Any,
 
 def _end_to_end(bus: Any, deployment: str, endpoint: str, group: Any, subsystems: int,
                 size: int, coupling: int, seed: int, agents: int | None, parent: str,
-                status: Any) -> dict[str, Any]:
+                status: Any, network: str = "random", horizon: int = 10) -> dict[str, Any]:
     from coordinator.bus_transport import RetryPolicy, assign_problem
     from coordinator.launcher import _split_ids as split_ids
+    from coordinator.launcher import water_problem
     from coordinator.parametric import solve_parametric
     from coordinator.transport import InProcessTransport
     from plants.random_qp import random_problem
 
-    problem = random_problem(subsystems, size, coupling, seed)
-    print(f"bench: end-to-end problem {subsystems} x {size} variables, {coupling} coupling "
-          "rows; in-process solve", file=status, flush=True)
+    if network == "random":
+        problem = random_problem(subsystems, size, coupling, seed)
+        described = {"generator": "plants.random_qp.random_problem", "kind": "generic",
+                     "size": size, "coupling": coupling}
+    else:
+        problem = water_problem(network, horizon, subsystems, seed=seed)
+        described = {"generator": "plants.water", "network": network, "horizon_h": horizon,
+                     "coupling": problem.n_coupling}
+    print(f"bench: end-to-end problem {problem.n_vars} variables in {subsystems} subproblems, "
+          f"{problem.n_coupling} coupling rows; in-process solve", file=status, flush=True)
     inproc = InProcessTransport(problem)
     t0 = time.perf_counter()
     ref = solve_parametric(inproc, problem.n)
@@ -274,8 +291,7 @@ def _end_to_end(bus: Any, deployment: str, endpoint: str, group: Any, subsystems
     lam_diff = float(np.max(np.abs(dist.lam - ref.lam), initial=0.0)) if same else None
     return {
         "problem": {
-            "generator": "plants.random_qp.random_problem", "kind": "generic",
-            "subsystems": subsystems, "size": size, "coupling": coupling, "seed": seed,
+            **described, "subsystems": subsystems, "seed": seed,
             "variables": problem.n_vars, "constraint_rows": problem.n_constraints,
             "agent_processes": len(groups), "status": dist.status,
         },
@@ -304,7 +320,8 @@ def run_bench_cli(args: argparse.Namespace) -> int:
     try:
         out = run_bench(args.requests, args.window, args.lambda_size, args.region_rows,
                         args.subsystems, args.size, args.coupling, args.seed, args.agents,
-                        args.max_seconds, args.skip_solve)
+                        args.max_seconds, args.skip_solve, network=args.network,
+                        horizon=args.horizon)
     except (LaunchError, BusError) as exc:
         print(f"paracoord bench bus: error: {exc}", file=sys.stderr)
         return 1

@@ -130,6 +130,32 @@ def _water_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _water_build(args: argparse.Namespace) -> CoupledProblem:
+    groups = args.groups or max(2, getattr(args, "agents", 2) or 2)
+    return water_problem(args.network, args.horizon, groups, seed=args.seed, scale=args.scale)
+
+
+def water_problem(
+    network: str, horizon: int, groups: int, seed: int = 0, scale: int = 1
+) -> CoupledProblem:
+    """The MPC QP of a generated water network, partitioned into ``groups`` tank groups.
+
+    Parameters
+    ----------
+    network : str
+        ``dwn3``, ``medium`` or ``barcelona`` (``scale > 1``: copies of Barcelona).
+    horizon : int
+        MPC horizon (hours).
+    groups : int
+        Local MPC agents.
+    seed : int
+        Network generator seed.
+    scale : int
+        Copies of the Barcelona-size network.
+
+    Returns
+    -------
+    CoupledProblem
+    """
     from plants.water import (
         auto_partition,
         barcelona_network,
@@ -139,17 +165,18 @@ def _water_build(args: argparse.Namespace) -> CoupledProblem:
         scaled_network,
     )
 
-    if args.scale > 1:
-        net = scaled_network(args.scale, seed=args.seed)
-    elif args.network == "dwn3":
+    if scale > 1:
+        net = scaled_network(scale, seed=seed)
+    elif network == "dwn3":
         net = dwn3_network()
-    elif args.network == "medium":
-        net = medium_network(seed=args.seed)
+    elif network == "medium":
+        net = medium_network(seed=seed)
+    elif network == "barcelona":
+        net = barcelona_network(seed=seed)
     else:
-        net = barcelona_network(seed=args.seed)
-    groups = args.groups or max(2, getattr(args, "agents", 2) or 2)
+        raise ValueError(f"unknown network {network!r}; choose one of {', '.join(WATER_NETWORKS)}")
     problem, _layout = build_mpc_problem(
-        net, auto_partition(net, groups), None, None, None, horizon=args.horizon
+        net, auto_partition(net, groups), None, None, None, horizon=horizon
     )
     return problem
 
