@@ -276,3 +276,28 @@ def test_server_of_ready_local_agents():
     finally:
         server.close()
         net.close()
+
+
+@pytest.mark.parametrize("kind", ["infeasible_coupling", "psd"])
+def test_certificates_and_proximal_rounds_travel_over_the_bus(kind):
+    # Support values (Farkas certificate) and recentring are agent methods too.
+    problem = random_problem(3, 6, 4, 0, kind=kind)
+    ref = solve_parametric(InProcessTransport(problem), problem.n)
+    net = InProcessBus()
+    server = AgentServer(net.session(), "d", ids=["a0", "a1"], heartbeat_period_s=None)
+    bus = net.session()
+    try:
+        transport = assign_problem(bus, "d", problem, discover_agents(bus, "d", 2, timeout_s=5))
+        res = solve_parametric(transport, problem.n)
+        assert res.status == ref.status
+        assert res.iterations == ref.iterations
+        if ref.status == "optimal":
+            assert_same_solution(res, ref)
+        else:
+            assert res.status == "infeasible"
+            np.testing.assert_allclose(
+                res.info["farkas_direction"], ref.info["farkas_direction"], atol=1e-12
+            )
+    finally:
+        server.close()
+        net.close()
