@@ -1,9 +1,38 @@
-"""A local-solver agent: one subproblem, its daqp workspace and its warm-start state.
+"""A local-solver agent: one subproblem, its local QP solvers and its warm-start state.
 
 The agent is pure numerics (no I/O): transports call its methods. It solves
-the local QP for a given lambda with daqp, warm-started from the previous
-active set (daqp keeps its working set across ``update`` calls), and builds
-the exact dual piece of the optimal active set (:mod:`agents.parametric`).
+the local QP for a given lambda and builds the exact dual piece of the optimal
+active set (:mod:`agents.parametric`).
+
+How a local solve works
+-----------------------
+Small problems (fewer than ``sparse_min_vars`` variables) are solved as
+before: daqp, warm-started by its own working set, then the dense
+construction of the piece (:func:`agents.parametric.build_piece`). Larger ones
+(the water-network agents: hundreds to a thousand variables, mostly at their
+bounds) take the sparse route:
+
+1. **Proposal.** The sparse interior-point solver PIQP solves the local QP
+   (milliseconds at a thousand variables, where the dense active-set solver
+   daqp needs up to a second) and the active set is read from its
+   multipliers and slacks. Optionally (``active_set_iterations > 0``)
+   primal-dual active-set iterations from the last optimal active set are
+   tried first.
+2. **Certificate.** The equality-constrained QP of the proposed active set is
+   solved with the active bounds eliminated (one LU of the KKT matrix of the
+   free variables only, :class:`agents.parametric.ActiveSetKKT`). Active-set
+   iterations (drop wrong-signed multipliers, add violated rows, keeping the
+   set linearly independent) repair a wrong proposal. A point is accepted only
+   if it is primal feasible and its multipliers have the right signs (within
+   ``verify_tol``): it is then the exact optimum, whichever solver proposed
+   the active set. The piece (:func:`agents.parametric.kkt_piece`) is the
+   exact quadratic of that active set and must contain lambda.
+3. **Fallback.** Otherwise daqp (warm-started from the last active set)
+   solves the QP; if the sparse factorization of its active set is singular
+   (dependent rows), the dense construction with its rank-revealing choice of
+   rows decides.
+
+``stats`` counts how often each route decided a solve.
 
 Positive semidefinite Hessians
 ------------------------------
@@ -21,19 +50,35 @@ usually already exact (exact Tikhonov regularization of polyhedral problems).
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import daqp
 import numpy as np
 import scipy.linalg as sla
+import scipy.sparse as sp
 
 from agents.errors import AgentError
-from agents.parametric import AffineLaw, build_piece
+from agents.parametric import (
+    ActiveSetKKT,
+    AffineLaw,
+    LocalQP,
+    PieceData,
+    SingularActiveSetError,
+    build_piece,
+    kkt_piece,
+    kkt_violations,
+    region_contains,
+)
 from agents.piece import DualPiece, DualPoint, PrimalReport
-from protocol.problem import Subproblem, as_dense
+from protocol.problem import Subproblem, as_csr
 
 _DAQP_INF = 1e30
 _EQ_SENSE = 5
+_ACTIVE = 1
+_LOWER = 2
+#: Factorized active sets remembered per agent (coordination revisits recent ones).
+_KKT_CACHE = 8
 
 
 @dataclass(frozen=True)
@@ -54,6 +99,22 @@ class AgentSettings:
         daqp feasibility tolerances (only used to identify the active set).
     iter_limit : int
         daqp iteration limit.
+    active_set_iterations : int
+        Active-set iterations from the last active set before the interior-point
+        solver is asked.
+    cleanup_iterations : int
+        Active-set iterations from the interior point's active set.
+    sparse_min_vars : int
+        Smallest problem (variables) solved by the sparse route (interior point,
+        active-set iterations, sparse KKT pieces); smaller ones use daqp and the
+        dense construction, which are faster there.
+    ipm_tol : float
+        PIQP tolerance (it only proposes the active set).
+    verify_tol : float
+        Relative feasibility and multiplier-sign tolerance of the optimality
+        certificate of an active set.
+    contain_tol : float
+        Scaled tolerance with which a new piece must contain its lambda.
     """
 
     active_tol: float = 1e-11
@@ -63,6 +124,12 @@ class AgentSettings:
     primal_tol: float = 1e-10
     dual_tol: float = 1e-12
     iter_limit: int = 100000
+    active_set_iterations: int = 0
+    cleanup_iterations: int = 12
+    sparse_min_vars: int = 150
+    ipm_tol: float = 1e-10
+    verify_tol: float = 1e-9
+    contain_tol: float = 1e-10
 
 
 def _is_positive_definite(H: np.ndarray, pd_tol: float) -> bool:
@@ -74,6 +141,163 @@ def _is_positive_definite(H: np.ndarray, pd_tol: float) -> bool:
     return bool(np.min(np.diag(L)) ** 2 > pd_tol * scale)
 
 
+class _ActiveSetSolver:
+    """Warm-started primal-dual active-set iterations on one :class:`LocalQP`."""
+
+    def __init__(self, qp: LocalQP, settings: AgentSettings) -> None:
+        self.qp = qp
+        self.settings = settings
+        self.active = qp.always_active()
+        self.upper = np.ones(self.active.size, dtype=bool)
+        self._cache: OrderedDict[bytes, ActiveSetKKT | None] = OrderedDict()
+        self._ipm = None
+        self.factorizations = 0
+
+    def kkt(self, active: np.ndarray, upper: np.ndarray) -> ActiveSetKKT | None:
+        """Factorization of an active set (cached); ``None`` if it is singular."""
+        active = np.asarray(active, dtype=int)
+        upper = np.asarray(upper, dtype=bool) | self.qp.is_eq[active]
+        key = active.tobytes() + upper.tobytes()
+        if key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        try:
+            kkt: ActiveSetKKT | None = ActiveSetKKT(self.qp, active, upper)
+        except SingularActiveSetError:
+            kkt = None
+        self.factorizations += 1
+        self._cache[key] = kkt
+        if len(self._cache) > _KKT_CACHE:
+            self._cache.popitem(last=False)
+        return kkt
+
+    def remember(self, active: np.ndarray, upper: np.ndarray) -> None:
+        """Start the next iterations from this active set."""
+        self.active = np.asarray(active, dtype=int)
+        self.upper = np.asarray(upper, dtype=bool)
+
+    def iterate(
+        self,
+        f: np.ndarray,
+        lam: np.ndarray | None,
+        kkt: ActiveSetKKT | None,
+        iterations: int,
+    ) -> tuple[ActiveSetKKT, np.ndarray, np.ndarray] | None:
+        """Active-set iterations from ``kkt``: a certified ``(kkt, x, mu)`` or ``None``.
+
+        Each iteration drops the active inequality rows whose multipliers have the
+        wrong sign and adds the violated rows that keep the active set linearly
+        independent (largest violations first).
+        """
+        s = self.settings
+        r = self.qp.n_rows
+        seen: set[bytes] = set()
+        for _ in range(iterations):
+            if kkt is None:
+                return None
+            key = kkt.active.tobytes() + kkt.upper.tobytes()
+            if key in seen:
+                return None
+            seen.add(key)
+            x, mu = kkt.point(f, lam)
+            in_active = np.zeros(r, dtype=bool)
+            in_active[kkt.active] = True
+            up = np.zeros(r, dtype=bool)
+            up[kkt.active] = kkt.upper
+            above, below, wrong, size = kkt_violations(
+                self.qp, x, mu, in_active, up, s.verify_tol, s.verify_tol
+            )
+            if not (above.any() or below.any() or wrong.any()):
+                self.remember(kkt.active, kkt.upper)
+                return kkt, x, mu
+            added = np.flatnonzero(above | below)
+            added = added[np.argsort(-size[added], kind="stable")]
+            added = kkt.independent(added, s.rank_tol)
+            in_active &= ~wrong
+            in_active[added] = True
+            up[added] = above[added]
+            active = np.flatnonzero(in_active)
+            kkt = self.kkt(active, up[active])
+        return None
+
+    def solve(
+        self, f: np.ndarray, lam: np.ndarray | None
+    ) -> tuple[ActiveSetKKT, np.ndarray, np.ndarray] | None:
+        """Certified optimum at ``lam``: active-set iterations, then the interior point."""
+        s = self.settings
+        found = None
+        if s.active_set_iterations > 0:
+            start = self.kkt(self.active, self.upper)
+            found = self.iterate(f, lam, start, s.active_set_iterations)
+        if found is not None:
+            return found
+        guess = self._interior_point(f, lam)
+        if guess is None:
+            return None
+        return self.iterate(f, lam, guess, s.cleanup_iterations)
+
+    def _interior_point(self, f: np.ndarray, lam: np.ndarray | None) -> ActiveSetKKT | None:
+        """Active set proposed by a PIQP solution (``None`` if PIQP fails)."""
+        import piqp
+
+        qp, n = self.qp, self.qp.n
+        g = f if lam is None or lam.size == 0 else f + qp.MT @ lam
+        p = qp.p
+        if self._ipm is None:
+            solver = piqp.SparseSolver()
+            st = solver.settings
+            tol = self.settings.ipm_tol
+            st.eps_abs = tol
+            st.eps_rel = tol
+            st.eps_duality_gap_abs = tol
+            st.eps_duality_gap_rel = tol
+            st.verbose = False
+            G = qp.G
+            solver.setup(
+                sp.csc_matrix(qp.H), g,
+                sp.csc_matrix(G[:p]), qp.bu[n : n + p],
+                sp.csc_matrix(G[p:]), np.full(qp.m, -np.inf), qp.bu[n + p :],
+                qp.bl[:n], qp.bu[:n],
+            )
+            self._ipm = solver
+        else:
+            self._ipm.update(c=g)
+        status = self._ipm.solve()
+        if status != piqp.PIQP_SOLVED:
+            return None
+        res = self._ipm.result
+        x = np.asarray(res.x)
+        mu = np.concatenate([
+            np.asarray(res.z_bu) - np.asarray(res.z_bl),
+            np.asarray(res.y),
+            np.asarray(res.z_u) - np.asarray(res.z_l),
+        ])
+        # Active: a multiplier larger than the slack, both relative to their scales.
+        Cx = qp.rows_times(x)
+        with np.errstate(invalid="ignore"):
+            slack_up = (qp.bu - Cx) / (1.0 + np.abs(qp.bu))
+            slack_lo = (Cx - qp.bl) / (1.0 + np.abs(qp.bl))
+        slack_up = np.where(np.isfinite(qp.bu), slack_up, np.inf)
+        slack_lo = np.where(np.isfinite(qp.bl), slack_lo, np.inf)
+        upper = slack_up <= slack_lo
+        slack = np.minimum(slack_up, slack_lo)
+        weight = np.abs(mu) / (1.0 + float(np.max(np.abs(mu), initial=0.0)))
+        strong = (weight > slack) & (weight > self.settings.active_tol)
+        base = qp.always_active()
+        cand = np.flatnonzero(strong & ~qp.is_eq)
+        cand = cand[np.argsort(-weight[cand], kind="stable")]
+        active = np.sort(np.concatenate([base, cand]))
+        kkt = self.kkt(active, upper[active])
+        if kkt is None:
+            start = self.kkt(base, np.ones(base.size, dtype=bool))
+            if start is None:
+                return None
+            keep = start.independent(cand, self.settings.rank_tol)
+            active = np.sort(np.concatenate([base, keep]))
+            kkt = self.kkt(active, upper[active])
+        return kkt
+
+
 class LocalAgent:
     """Solver agent of one subproblem.
 
@@ -83,6 +307,13 @@ class LocalAgent:
         The local QP and its coupling block.
     settings : AgentSettings, optional
         Solver settings.
+
+    Attributes
+    ----------
+    stats : dict of str to int
+        How local solves were decided: ``active_set`` (certified active-set
+        iterations, possibly after the interior point), ``daqp`` (fallback
+        solves), ``reference`` (dense rank-revealing piece construction).
     """
 
     def __init__(self, subproblem: Subproblem, settings: AgentSettings | None = None) -> None:
@@ -91,69 +322,186 @@ class LocalAgent:
         self.name = subproblem.name
         self.rows = subproblem.touched_rows()
         n = subproblem.n_vars
-        self._H = as_dense(subproblem.H)
+        self._n = n
+        H = as_csr(subproblem.H)
+        self._H = H
         self._f = np.asarray(subproblem.f, dtype=float)
-        self._M = as_dense(subproblem.M)[self.rows]
-        Aeq = as_dense(subproblem.Aeq)
-        A = as_dense(subproblem.A)
-        self._C = np.vstack([np.eye(n), Aeq, A])
-        self._bl = np.concatenate([subproblem.lb, subproblem.beq, np.full(A.shape[0], -np.inf)])
-        self._bu = np.concatenate([subproblem.ub, subproblem.beq, subproblem.b])
-        self._is_eq = np.zeros(self._C.shape[0], dtype=bool)
-        self._is_eq[n : n + Aeq.shape[0]] = True
-        self.regularized = not _is_positive_definite(self._H, self.settings.pd_tol)
-        diag_scale = max(1.0, float(np.max(np.abs(np.diag(self._H))))) if n else 1.0
+        self._M = as_csr(subproblem.M)[self.rows]
+        self.regularized = not _is_positive_definite(H.toarray(), self.settings.pd_tol)
+        diag_scale = max(1.0, float(np.max(np.abs(H.diagonal())))) if n else 1.0
         self._eps = self.settings.prox_eps * diag_scale if self.regularized else 0.0
-        self._Hreg = self._H + self._eps * np.eye(n)
-        self._L = np.linalg.cholesky(self._Hreg)
-        self._Cw = sla.solve_triangular(self._L, self._M.T, lower=True)
+        self._Hreg = sp.csr_matrix(H + self._eps * sp.identity(n, format="csr"))
+        self._qp = LocalQP(
+            self._Hreg,
+            self._M,
+            subproblem.Aeq,
+            subproblem.beq,
+            subproblem.A,
+            subproblem.b,
+            subproblem.lb,
+            subproblem.ub,
+        )
+        self._large = n >= self.settings.sparse_min_vars
+        # equality rows as the dense construction stacks them (bounds with lb = ub excluded)
+        self._eq_rows = np.zeros(self._qp.n_rows, dtype=bool)
+        self._eq_rows[n : n + self._qp.p] = True
         self._centre = np.zeros(n)
         self._set_linear_cost()
-        self._model = daqp.Model()
-        sense = np.where(self._is_eq, _EQ_SENSE, 0).astype(np.int32)
-        self._sense = sense
-        bu = np.clip(self._bu, -_DAQP_INF, _DAQP_INF)
-        bl = np.clip(self._bl, -_DAQP_INF, _DAQP_INF)
-        flag = self._model.setup(self._Hreg, self._f_eff, np.vstack([Aeq, A]), bu, bl, sense)
-        flag = flag[0] if isinstance(flag, tuple) else flag
-        if flag < 0:
-            raise AgentError(self.name, "solver", f"daqp setup failed (exit flag {flag})")
-        s = self.settings
-        self._model.settings = {
-            "primal_tol": s.primal_tol,
-            "dual_tol": s.dual_tol,
-            "iter_limit": s.iter_limit,
-            "eps_prox": 0.0,
-        }
+        self._solver = _ActiveSetSolver(self._qp, self.settings)
+        self._aug: tuple[float, _ActiveSetSolver] | None = None
+        self._aug_daqp: tuple[float, daqp.Model] | None = None
+        self._model: daqp.Model | None = None
+        self._dense: tuple[np.ndarray, ...] | None = None
         self._last_law: AffineLaw | None = None
         self._last_piece: DualPiece | None = None
         self._last_x: np.ndarray | None = None
         self.solves = 0
+        self.stats = {"active_set": 0, "daqp": 0, "reference": 0}
+
+    # -- cost and lazily built fallbacks ------------------------------------------------
 
     def _set_linear_cost(self) -> None:
         # J + eps/2 |x - c|^2 = 1/2 x'(H + eps I)x + (f - eps c)'x + eps/2 |c|^2.
         self._f_eff = self._f - self._eps * self._centre
         self._prox_constant = 0.5 * self._eps * float(self._centre @ self._centre)
-        self._Fw = sla.solve_triangular(self._L, self._f_eff, lower=True)
 
-    def _solve(self, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _sense(self) -> np.ndarray:
+        sense = np.zeros(self._qp.n_rows, dtype=np.int32)
+        sense[self._n : self._n + self._qp.p] = _EQ_SENSE
+        return sense
+
+    def _daqp_setup(self, H: sp.spmatrix, f: np.ndarray) -> daqp.Model:
+        qp = self._qp
+        model = daqp.Model()
+        flag = model.setup(
+            H.toarray(),
+            f,
+            qp.G.toarray(),
+            np.clip(qp.bu, -_DAQP_INF, _DAQP_INF),
+            np.clip(qp.bl, -_DAQP_INF, _DAQP_INF),
+            self._sense(),
+        )
+        flag = flag[0] if isinstance(flag, tuple) else flag
+        if flag < 0:
+            raise AgentError(self.name, "solver", f"daqp setup failed (exit flag {flag})")
+        s = self.settings
+        model.settings = {
+            "primal_tol": s.primal_tol,
+            "dual_tol": s.dual_tol,
+            "iter_limit": s.iter_limit,
+            "eps_prox": 0.0,
+        }
+        return model
+
+    def _dense_data(self) -> tuple[np.ndarray, ...]:
+        """Dense data of the reference construction (built on first use)."""
+        if self._dense is None:
+            Hd = self._Hreg.toarray()
+            L = np.linalg.cholesky(Hd)
+            C = np.vstack([np.eye(self._n), self._qp.G.toarray()])
+            Md = self._M.toarray()
+            Cw = sla.solve_triangular(L, Md.T, lower=True)
+            self._dense = (L, Hd, C, Md, Cw)
+        return self._dense
+
+    # -- local solves ------------------------------------------------------------------
+
+    def _check_lam(self, lam: np.ndarray) -> np.ndarray:
         lam = np.asarray(lam, dtype=float)
         if lam.shape != (self.rows.size,):
             raise AgentError(
                 self.name, "protocol", f"lambda has shape {lam.shape}, expected ({self.rows.size},)"
             )
-        self._model.update(f=self._f_eff + self._M.T @ lam)
-        x, _fval, flag, info = self._model.solve()
-        self.solves += 1
+        return lam
+
+    def _daqp_solve(
+        self, model: daqp.Model, f: np.ndarray, solver: _ActiveSetSolver
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if self._large:
+            # Warm start from the last optimal active set (daqp's working set is the sense
+            # flags); small problems keep daqp's own working set from its last solve.
+            sense = self._sense()
+            ineq = ~self._qp.is_eq[solver.active]
+            rows = solver.active[ineq]
+            sense[rows] = _ACTIVE + _LOWER * (~solver.upper[ineq]).astype(np.int32)
+            model.update(f=f, sense=sense)
+        else:
+            model.update(f=f)
+        x, _fval, flag, info = model.solve()
+        self.stats["daqp"] += 1
         if flag < 0:
             # A warm start far from the new optimum can stall daqp; a cold start decides.
-            self._model.update(sense=self._sense)
-            x, _fval, flag, info = self._model.solve()
+            model.update(sense=self._sense())
+            x, _fval, flag, info = model.solve()
         if flag == -1:
             raise AgentError(self.name, "infeasible", "local constraints are infeasible")
         if flag < 0:
             raise AgentError(self.name, "solver", f"daqp failed with exit flag {flag}")
         return np.asarray(x, dtype=float), np.asarray(info["lam"], dtype=float)
+
+    def _daqp_point(self, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self._model is None:
+            self._model = self._daqp_setup(self._Hreg, self._f_eff)
+        return self._daqp_solve(self._model, self._f_eff + self._M.T @ lam, self._solver)
+
+    def _identify(self, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Active set of a solver's multipliers: equalities and clearly nonzero multipliers."""
+        mu_scale = 1.0 + (np.max(np.abs(mu)) if mu.size else 0.0)
+        strong = np.abs(mu) > self.settings.active_tol * mu_scale
+        active = np.flatnonzero(self._qp.is_eq | strong)
+        return active, (mu[active] > 0.0) | self._qp.is_eq[active]
+
+    def _try_piece(self, kkt: ActiveSetKKT | None, lam: np.ndarray) -> PieceData | None:
+        if kkt is None:
+            return None
+        data, consistent = kkt_piece(kkt, self._f_eff, self.settings.verify_tol)
+        if consistent and region_contains(data, lam, self.settings.contain_tol):
+            return data
+        return None
+
+    def _piece_data(self, lam: np.ndarray) -> PieceData:
+        self.solves += 1
+        solver = self._solver
+        data = None
+        if self._large:
+            found = solver.solve(self._f_eff, lam)
+            if found is not None:
+                data = self._try_piece(found[0], lam)
+                if data is not None:
+                    self.stats["active_set"] += 1
+                    return data
+        x, mu = self._daqp_point(lam)
+        if self._large:
+            data = self._try_piece(solver.kkt(*self._identify(mu)), lam)
+        if data is None:
+            self.stats["reference"] += 1
+            L, Hd, C, Md, Cw = self._dense_data()
+            Fw = sla.solve_triangular(L, self._f_eff, lower=True, check_finite=False)
+            data = build_piece(
+                L, Hd, self._f_eff, C, self._qp.bl, self._qp.bu, self._eq_rows, Md, Cw, Fw,
+                x, mu, self.settings.active_tol, self.settings.rank_tol,
+            )
+        if self._large:
+            law = data.law
+            order = np.argsort(law.active, kind="stable")
+            active = law.active[order]
+            mu_at = (law.U @ lam + law.u0)[order]
+            solver.remember(active, (mu_at > 0.0) | self._qp.is_eq[active])
+        return data
+
+    def _point_solve(self, lam: np.ndarray) -> np.ndarray:
+        self.solves += 1
+        if self._large:
+            found = self._solver.solve(self._f_eff, lam)
+            if found is not None:
+                self.stats["active_set"] += 1
+                return found[1]
+        x, mu = self._daqp_point(lam)
+        if self._large:
+            self._solver.remember(*self._identify(mu))
+        return x
+
+    # -- agent methods -----------------------------------------------------------------
 
     def piece(self, lam: np.ndarray) -> DualPiece:
         """Solve at ``lam`` and return the exact dual piece of the optimal active set.
@@ -167,24 +515,8 @@ class LocalAgent:
         -------
         DualPiece
         """
-        lam = np.asarray(lam, dtype=float)
-        x, mu = self._solve(lam)
-        data = build_piece(
-            self._L,
-            self._Hreg,
-            self._f_eff,
-            self._C,
-            self._bl,
-            self._bu,
-            self._is_eq,
-            self._M,
-            self._Cw,
-            self._Fw,
-            x,
-            mu,
-            self.settings.active_tol,
-            self.settings.rank_tol,
-        )
+        lam = self._check_lam(lam)
+        data = self._piece_data(lam)
         self._last_law = data.law
         piece = DualPiece(
             agent=self.name,
@@ -203,8 +535,8 @@ class LocalAgent:
 
     def point(self, lam: np.ndarray) -> DualPoint:
         """Solve at ``lam`` and return the local dual value and gradient only."""
-        lam = np.asarray(lam, dtype=float)
-        x, _mu = self._solve(lam)
+        lam = self._check_lam(lam)
+        x = self._point_solve(lam)
         Mx = self._M @ x
         value = float(0.5 * x @ (self._Hreg @ x) + self._f_eff @ x + lam @ Mx) + self._prox_constant
         self._last_x = x
@@ -217,15 +549,20 @@ class LocalAgent:
         and whose ``gradient`` is ``M x``.
         """
         target = np.asarray(target, dtype=float)
-        model = self._augmented_model(float(rho))
-        model.update(f=self._f_eff - rho * (self._M.T @ target))
-        x, _fval, flag, _info = model.solve()
+        rho = float(rho)
+        f = self._f_eff - rho * (self._M.T @ target)
+        solver = self._augmented_solver(rho)
         self.solves += 1
-        if flag == -1:
-            raise AgentError(self.name, "infeasible", "local constraints are infeasible")
-        if flag < 0:
-            raise AgentError(self.name, "solver", f"daqp failed with exit flag {flag}")
-        x = np.asarray(x, dtype=float)
+        found = solver.solve(f, None) if self._large else None
+        if found is not None:
+            self.stats["active_set"] += 1
+            x = found[1]
+        else:
+            if self._aug_daqp is None or self._aug_daqp[0] != rho:
+                self._aug_daqp = (rho, self._daqp_setup(solver.qp.H, f))
+            x, mu = self._daqp_solve(self._aug_daqp[1], f, solver)
+            if self._large:
+                solver.remember(*self._identify(mu))
         self._last_x = x
         return DualPoint(
             agent=self.name,
@@ -235,25 +572,15 @@ class LocalAgent:
             x=x,
         )
 
-    def _augmented_model(self, rho: float) -> daqp.Model:
-        cached = getattr(self, "_aug", None)
-        if cached is not None and cached[0] == rho:
-            return cached[1]
-        n = self._H.shape[0]
-        model = daqp.Model()
-        sense = np.where(self._is_eq[n:], _EQ_SENSE, 0).astype(np.int32)
-        sense = np.concatenate([np.zeros(n, dtype=np.int32), sense])
-        model.setup(
-            self._Hreg + rho * (self._M.T @ self._M),
-            self._f_eff,
-            self._C[n:],
-            np.clip(self._bu, -_DAQP_INF, _DAQP_INF),
-            np.clip(self._bl, -_DAQP_INF, _DAQP_INF),
-            sense,
-        )
-        model.settings = {"primal_tol": self.settings.primal_tol, "eps_prox": 0.0}
-        self._aug = (rho, model)
-        return model
+    def _augmented_solver(self, rho: float) -> _ActiveSetSolver:
+        if self._aug is not None and self._aug[0] == rho:
+            return self._aug[1]
+        qp = self._qp.with_hessian(self._Hreg + rho * (self._M.T @ self._M))
+        solver = _ActiveSetSolver(qp, self.settings)
+        previous = self._aug[1] if self._aug is not None else self._solver
+        solver.remember(previous.active, previous.upper)
+        self._aug = (rho, solver)
+        return solver
 
     def primal(self, lam: np.ndarray) -> PrimalReport:
         """Local primal solution at ``lam`` with its KKT residual for the original problem.
@@ -267,14 +594,15 @@ class LocalAgent:
             self.piece(lam)
         assert self._last_law is not None
         law = self._last_law
+        qp = self._qp
         x = law.x(lam)
-        mu = law.multipliers(lam, self._C.shape[0])
+        mu = law.multipliers(lam, qp.n_rows)
         self._last_x = x
-        stationarity = self._H @ x + self._f + self._M.T @ lam + self._C.T @ mu
+        stationarity = self._H @ x + self._f + self._M.T @ lam + qp.transpose_times(mu)
         # Multiplier signs hold by construction inside the region, so stationarity
         # (of the original, unregularized problem) and feasibility are what is left.
-        Cx = self._C @ x
-        infeasibility = np.maximum(np.maximum(Cx - self._bu, self._bl - Cx), 0.0)
+        Cx = qp.rows_times(x)
+        infeasibility = np.maximum(np.maximum(Cx - qp.bu, qp.bl - Cx), 0.0)
         residual = max(
             float(np.max(np.abs(stationarity), initial=0.0)),
             float(np.max(infeasibility, initial=0.0)),

@@ -467,6 +467,11 @@ class ActiveSetKKT:
 
     def law(self, f: np.ndarray) -> AffineLaw:
         """The affine primal and multiplier laws of this active set."""
+        return self.law_parts(f)[0]
+
+    def law_parts(self, f: np.ndarray) -> tuple[AffineLaw, np.ndarray, np.ndarray]:
+        """The affine laws and ``(cols, Z)``: the coupling columns that reach the free
+        variables and ``X[free][:, cols]`` (every other entry of ``X`` is zero)."""
         qp, n = self.qp, self.qp.n
         t = qp.M.shape[0]
         nf, w = self.nf, self.w
@@ -479,20 +484,84 @@ class ActiveSetKKT:
         rhs[:nf, c] = -(f + qp.H @ self.x_fixed)[self.fi]
         rhs[nf:, c] = self.hG
         sol = self._solve(rhs)
+        Z, UG = sol[:nf, :c], sol[nf:, :c]
         X = np.zeros((n, t))
-        X[np.ix_(self.fi, cols)] = sol[:nf, :c]
+        X[np.ix_(self.fi, cols)] = Z
         x0 = self.x_fixed.copy()
         x0[self.fi] = sol[:nf, c]
-        UR = np.zeros((qp.G.shape[0], t))
-        UR[np.ix_(self.gen, cols)] = sol[nf:, :c]
         uR0 = np.zeros(qp.G.shape[0])
         uR0[self.gen] = sol[nf:, c]
-        # stationarity rows of the fixed variables give their multipliers
-        UF = -(qp.H[self.F] @ X + MT[self.F] + qp.GT[self.F] @ UR)
-        uF0 = -(qp.H[self.F] @ x0 + f[self.F] + qp.GT[self.F] @ uR0)
-        U = np.vstack([UF, UR[self.gen]])
+        # stationarity rows of the fixed variables give their multipliers:
+        # U_F = -(H_F: X + M'_F + G_F' U_R), nonzero beyond `cols` only through M'_F.
+        nF = self.F.size
+        U = np.zeros((nF + w, t))
+        U[:nF] = -MT[self.F]
+        if nF and c:
+            HFf = qp.H[self.F][:, self.fi]
+            GFg = qp.GT[self.F][:, self.gen]
+            U[:nF, cols] -= HFf @ Z + GFg @ UG
+        U[nF:, cols] = UG
+        uF0 = -(qp.H @ x0 + f + qp.GT @ uR0)[self.F]
         u0 = np.concatenate([uF0, uR0[self.gen]])
-        return AffineLaw(X=X, x0=x0, active=self.active, U=U, u0=u0)
+        law = AffineLaw(X=X, x0=x0, active=self.active, U=U, u0=u0)
+        return law, cols, Z
+
+    def independent(self, candidates: np.ndarray, tol: float) -> np.ndarray:
+        """Candidate rows that can join this active set, greedily in the given order.
+
+        A candidate row ``a`` is independent of the active rows when its free part has
+        a nonzero projection ``a_f' P a_f`` with ``P`` the top-left block of the inverse
+        KKT matrix (the projector onto the null space of the active rows in the
+        ``H_ff^-1`` metric). An incremental Cholesky factorization of
+        ``S = A_f P A_f'`` in priority order keeps the candidates whose pivot exceeds
+        ``tol * |a_f|^2 / max diag H``.
+
+        Parameters
+        ----------
+        candidates : (c,) int ndarray
+            Stacked indices of inactive rows, in priority order.
+        tol : float
+            Relative pivot threshold.
+
+        Returns
+        -------
+        ndarray
+            The accepted candidates (a subsequence of ``candidates``).
+        """
+        qp, n = self.qp, self.qp.n
+        c = candidates.size
+        if c == 0 or self.nf == 0:
+            return candidates[:0]
+        pos = np.full(n, -1, dtype=int)
+        pos[self.fi] = np.arange(self.nf)
+        A = np.zeros((self.nf, c))
+        bound = candidates < n
+        cols = np.flatnonzero(bound)
+        free_bound = pos[candidates[cols]] >= 0
+        A[pos[candidates[cols[free_bound]]], cols[free_bound]] = 1.0
+        general = np.flatnonzero(~bound)
+        if general.size:
+            A[:, general] = qp.G[candidates[general] - n].toarray()[:, self.fi].T
+        Y = self._solve(np.vstack([A, np.zeros((self.w, c))]))[: self.nf]
+        S = A.T @ Y
+        S = 0.5 * (S + S.T)
+        hmax = max(float(np.max(qp.H.diagonal(), initial=0.0)), 1e-300)
+        floor = tol * np.einsum("ij,ij->j", A, A) / hmax
+        L = np.zeros((c, c))
+        kept: list[int] = []
+        for j in range(c):
+            k = len(kept)
+            if k:
+                ell = sla.solve_triangular(L[:k, :k], S[kept, j], lower=True, check_finite=False)
+                d = S[j, j] - float(ell @ ell)
+            else:
+                ell = np.zeros(0)
+                d = S[j, j]
+            if d > floor[j] and d > 0.0:
+                L[k, :k] = ell
+                L[k, k] = np.sqrt(d)
+                kept.append(j)
+        return candidates[np.asarray(kept, dtype=int)]
 
 
 def kkt_piece(kkt: ActiveSetKKT, f: np.ndarray, tol: float) -> tuple[PieceData, bool]:
@@ -521,21 +590,25 @@ def kkt_piece(kkt: ActiveSetKKT, f: np.ndarray, tol: float) -> tuple[PieceData, 
         set is optimal for no lambda and the piece must not be used).
     """
     qp, n = kkt.qp, kkt.qp.n
-    law = kkt.law(f)
+    law, cols, Z = kkt.law_parts(f)
     X, x0 = law.X, law.x0
     fi = kkt.fi
-    Q = qp.M @ X
+    t = X.shape[1]
+    Mc = qp.M[:, fi] @ Z if fi.size else np.zeros((t, 0))
+    Q = np.zeros((t, t))
+    Q[:, cols] = Mc
     Q = 0.5 * (Q + Q.T)
     q = qp.M @ x0
     c = float(0.5 * x0 @ (qp.H @ x0) + f @ x0)
 
-    # inactive rows in stacked order: free-variable bounds, then general rows
+    # Inactive rows in stacked order (free-variable bounds, then general rows); their
+    # coefficients live on `cols` only. Then the signs of the active inequalities.
     inactive_gen = np.ones(qp.G.shape[0], dtype=bool)
     inactive_gen[kkt.gen] = False
     ig = np.flatnonzero(inactive_gen)
-    GX = qp.G[ig] @ X if ig.size else np.zeros((0, X.shape[1]))
-    CX = np.vstack([X[fi], GX])
-    Cx0 = np.concatenate([x0[fi], qp.G[ig] @ x0 if ig.size else np.zeros(0)])
+    Gi = qp.G[ig]
+    CZ = np.vstack([Z, Gi[:, fi] @ Z]) if ig.size else Z
+    Cx0 = np.concatenate([x0[fi], Gi @ x0]) if ig.size else x0[fi]
     rows = np.concatenate([fi, n + ig])
     bu, bl = qp.bu[rows], qp.bl[rows]
     up = np.isfinite(bu)
@@ -543,19 +616,35 @@ def kkt_piece(kkt: ActiveSetKKT, f: np.ndarray, tol: float) -> tuple[PieceData, 
     act_ineq = ~qp.is_eq[kkt.active]
     up_act = act_ineq & kkt.upper
     lo_act = act_ineq & ~kkt.upper
-    region_H = np.vstack([CX[up], -CX[lo], -law.U[up_act], law.U[lo_act]])
-    region_k = np.concatenate(
+    norm_C = np.sqrt(np.einsum("ij,ij->i", CZ, CZ))
+    norm_U = np.sqrt(np.einsum("ij,ij->i", law.U, law.U))
+    k_all = np.concatenate(
         [bu[up] - Cx0[up], Cx0[lo] - bl[lo], law.u0[up_act], -law.u0[lo_act]]
     )
+    norms = np.concatenate([norm_C[up], norm_C[lo], norm_U[up_act], norm_U[lo_act]])
     bound_scale = np.concatenate(
         [np.abs(bu[up]), np.abs(bl[lo]), np.zeros(int(up_act.sum() + lo_act.sum()))]
     )
-    norms = np.sqrt(np.einsum("ij,ij->i", region_H, region_H))
     coef_scale = max(1.0, float(np.max(norms))) if norms.size else 1.0
     keep = norms > 1e-12 * coef_scale
-    consistent = bool(np.all(region_k[~keep] >= -tol * (1.0 + bound_scale[~keep])))
-    region_H = region_H[keep] / norms[keep, None]
-    region_k = region_k[keep] / norms[keep]
+    consistent = bool(np.all(k_all[~keep] >= -tol * (1.0 + bound_scale[~keep])))
+    # Rows kept, assembled once: (source rows, sign) per block.
+    n_up, n_lo, n_ua = int(up.sum()), int(lo.sum()), int(up_act.sum())
+    k_up, k_lo = keep[:n_up], keep[n_up : n_up + n_lo]
+    k_ua, k_la = keep[n_up + n_lo : n_up + n_lo + n_ua], keep[n_up + n_lo + n_ua :]
+    c_up = np.flatnonzero(up)[k_up]
+    c_lo = np.flatnonzero(lo)[k_lo]
+    u_up = np.flatnonzero(up_act)[k_ua]
+    u_lo = np.flatnonzero(lo_act)[k_la]
+    m1, m2 = c_up.size, c_up.size + c_lo.size
+    region_H = np.zeros((int(keep.sum()), t))
+    region_H[:m1, cols] = CZ[c_up]
+    region_H[m1:m2, cols] = -CZ[c_lo]
+    region_H[m2 : m2 + u_up.size] = -law.U[u_up]
+    region_H[m2 + u_up.size :] = law.U[u_lo]
+    scale = norms[keep]
+    region_H /= scale[:, None]
+    region_k = k_all[keep] / scale
     piece = PieceData(Q=Q, q=q, c=c, region_H=region_H, region_k=region_k, law=law)
     return piece, consistent
 
@@ -616,59 +705,3 @@ def kkt_violations(
     wrong = ineq & ((upper & (mu < -mu_tol)) | (~upper & (mu > mu_tol)))
     violation = np.where(above, over, 0.0) + np.where(below, under, 0.0)
     return above, below, wrong, violation
-
-
-def independent_additions(
-    qp: LocalQP, active: np.ndarray, candidates: np.ndarray, tol: float
-) -> np.ndarray:
-    """Candidates that can join an independent active set, greedily in the given order.
-
-    Parameters
-    ----------
-    qp : LocalQP
-        The local problem.
-    active : (w,) int ndarray
-        Stacked indices of a linearly independent active set (kept whole).
-    candidates : (c,) int ndarray
-        Stacked indices of rows to add, in priority order.
-    tol : float
-        A candidate is dependent when the part of its row orthogonal to the
-        active rows and to the accepted candidates is below ``tol`` times its norm.
-
-    Returns
-    -------
-    ndarray
-        The accepted candidates (a subsequence of ``candidates``).
-    """
-    n = qp.n
-    F = active[active < n]
-    gen = active[active >= n] - n
-    free = np.ones(n, dtype=bool)
-    free[F] = False
-    fi = np.flatnonzero(free)
-    nf = fi.size
-    pos = np.full(n, -1, dtype=int)
-    pos[fi] = np.arange(nf)
-    # rows restricted to the free variables (the fixed ones are spanned by their bounds)
-    basis = qp.G[gen][:, fi].toarray().T if gen.size else np.zeros((nf, 0))
-    if basis.shape[1]:
-        basis = sla.qr(basis, mode="economic", check_finite=False)[0]
-    V = np.zeros((nf, candidates.size))
-    bounds = candidates < n
-    V[pos[candidates[bounds]], np.flatnonzero(bounds)] = 1.0
-    general = np.flatnonzero(~bounds)
-    if general.size:
-        V[:, general] = qp.G[candidates[general] - n][:, fi].toarray().T
-    norms = np.linalg.norm(V, axis=0)
-    V = V - basis @ (basis.T @ V)
-    accepted: list[int] = []
-    extra = np.zeros((nf, 0))
-    for j in range(candidates.size):
-        v = V[:, j]
-        for _ in range(2):
-            v = v - extra @ (extra.T @ v)
-        size = float(np.linalg.norm(v))
-        if size > tol * max(norms[j], 1e-300):
-            accepted.append(j)
-            extra = np.column_stack([extra, v / size])
-    return candidates[np.asarray(accepted, dtype=int)]

@@ -1,0 +1,632 @@
+"""``paracoord bench water``: the report's water-network MPC study (section 5.6).
+
+A closed loop of ``S`` hourly MPC steps (:func:`plants.water.simulate_closed_loop`)
+is driven by the centralized reference solution (PIQP), so that every method solves
+the same sequence of QPs; at every step each distributed method solves the
+same QP as well:
+
+- ``centralized``: PIQP on the stacked QP (the reference);
+- ``lbfgs``: dual decomposition with L-BFGS, stopped at the report's criterion
+  (maximum flow error below 0.01 m3/h against the centralized solution of the
+  same step), warm-started from the previous step's multipliers;
+- ``admm``: ADMM consensus at ``--tol`` (cold start: ADMM has no warm start);
+- ``parametric``: parametric coordination (exact), warm-started from the
+  previous step's multipliers shifted by one hour.
+
+Times per method and step:
+
+- ``time_s``: sequential, agents in this process (``InProcessTransport``);
+- ``parallel_time_s``: agents in ``--workers`` worker processes
+  (``ProcessPoolTransport``; pool start-up excluded);
+- ``critical_path_time_s``: a model, not a measurement: the in-process
+  coordinator time plus, for every round, the slowest agent of that round.
+
+Flow differences are ``max |flow - reference flow|`` over the whole planned
+horizon and all steps (:meth:`plants.water.MpcLayout.flows`), in m3/h; the
+reference is PIQP at tolerance 1e-12 (the timed centralized row is PIQP at
+its default 1e-9, whose own flow error is reported too).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from agents.local_agent import LocalAgent
+from coordinator.baselines.admm import AdmmSettings, solve_admm
+from coordinator.baselines.centralized import solve_centralized
+from coordinator.baselines.lbfgs import LbfgsSettings, solve_lbfgs
+from coordinator.bench_random import machine_description
+from coordinator.parametric import ParametricSettings, solve_parametric
+from coordinator.result import SolveResult
+from coordinator.transport import AgentTransport, InProcessTransport, ProcessPoolTransport
+from plants.water import (
+    MpcLayout,
+    MpcWeights,
+    Network,
+    auto_partition,
+    barcelona_network,
+    build_centralized_size,
+    dwn3_network,
+    medium_network,
+    scaled_network,
+    simulate_closed_loop,
+)
+from plants.water.mpc import MpcBuilder
+from protocol.problem import CoupledProblem
+
+NETWORKS = ("dwn3", "medium", "barcelona")
+METHODS = ("centralized", "lbfgs", "admm", "parametric")
+DISTRIBUTED = ("lbfgs", "admm", "parametric")
+#: Agents (groups of tanks) per network when ``--agents`` is not given.
+DEFAULT_AGENTS = {"dwn3": 2, "medium": 4, "barcelona": 8}
+#: The report's L-BFGS stopping criterion: maximum flow error in m3/h.
+FLOW_TOL = 0.01
+#: Tolerance of the reference solution (PIQP) against which flows are compared.
+REFERENCE_TOL = 1e-12
+
+CRITICAL_PATH_NOTE = (
+    "model, not a measurement: in-process coordinator time plus the slowest agent of every "
+    "round (agents timed one by one in this process)"
+)
+
+
+@dataclass(frozen=True)
+class WaterBenchConfig:
+    """What ``paracoord bench water`` runs (one typed table of defaults).
+
+    Attributes
+    ----------
+    network : str
+        ``dwn3``, ``medium`` or ``barcelona``.
+    scale : int or None
+        If given, ``scaled_network(scale)`` (that many Barcelona-size copies).
+    horizon : int
+        MPC horizon ``N`` (h).
+    steps : int
+        Closed-loop MPC steps ``S``.
+    agents : int or None
+        Groups of tanks (default per network, times ``scale``).
+    workers : int
+        Worker processes of the parallel runs (0 or 1: no parallel runs).
+    methods : tuple of str
+        Methods to run (``centralized`` always runs: it is the reference).
+    seed : int
+        Network and demand seed.
+    tol : float
+        ADMM coupling tolerance.
+    max_iterations : int
+        Round limit of the parametric coordinator and of L-BFGS.
+    admm_max_iterations : int
+        Round limit of ADMM.
+    show_progress : bool
+        Progress bar on stderr.
+    """
+
+    network: str = "medium"
+    scale: int | None = None
+    horizon: int = 24
+    steps: int = 3
+    agents: int | None = None
+    workers: int = 2
+    methods: tuple[str, ...] = METHODS
+    seed: int = 0
+    tol: float = 1e-6
+    max_iterations: int = 2000
+    admm_max_iterations: int = 500
+    show_progress: bool = True
+
+    def n_agents(self) -> int:
+        """Agents used (the default scales with ``scale``)."""
+        if self.agents is not None:
+            return self.agents
+        base = DEFAULT_AGENTS["barcelona" if self.scale else self.network]
+        return base * (self.scale or 1)
+
+
+def make_network(name: str, scale: int | None = None, seed: int = 0) -> Network:
+    """The network of a bench run."""
+    if scale is not None:
+        return scaled_network(scale, seed=seed)
+    if name == "dwn3":
+        return dwn3_network()
+    if name == "medium":
+        return medium_network(seed)
+    if name == "barcelona":
+        return barcelona_network(seed)
+    raise ValueError(f"unknown network {name!r}; choose one of {', '.join(NETWORKS)}")
+
+
+def shift_multipliers(lam: np.ndarray, layout: MpcLayout) -> np.ndarray:
+    """Coupling multipliers of one MPC step moved one hour ahead (last hour repeated).
+
+    Coupling row ``t * n_int + i`` is interaction flow ``i`` at step ``t``
+    (:class:`plants.water.MpcLayout`), so the warm start of the next step is
+    ``lam[t + 1]`` at ``t`` and the last hour is kept.
+    """
+    n_int = layout.interactions.shape[0]
+    if n_int == 0 or lam.size != layout.horizon * n_int:
+        return np.asarray(lam, dtype=float).copy()
+    grid = np.asarray(lam, dtype=float).reshape(layout.horizon, n_int)
+    return np.vstack([grid[1:], grid[-1:]]).ravel()
+
+
+class TimedTransport(AgentTransport):
+    """In-process agents called one by one, each call timed (for the critical-path model).
+
+    ``rounds`` holds, for every :meth:`call`, the list of agent times in seconds.
+    """
+
+    def __init__(self, problem: CoupledProblem) -> None:
+        self._inner = InProcessTransport(problem)
+        self.rounds: list[list[float]] = []
+
+    @property
+    def names(self) -> list[str]:
+        return self._inner.names
+
+    @property
+    def rows(self) -> dict[str, np.ndarray]:
+        return self._inner.rows
+
+    def agent(self, name: str) -> LocalAgent:
+        """The agent object named ``name``."""
+        return self._inner.agent(name)
+
+    def call(self, method: str, args: Mapping[str, Sequence[Any]]) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        times = []
+        for name, a in args.items():
+            t0 = time.perf_counter()
+            out.update(self._inner.call(method, {name: a}))
+            times.append(time.perf_counter() - t0)
+        self.rounds.append(times)
+        return out
+
+    def critical_path(self, total: float) -> float:
+        """Coordinator time (``total`` minus all agent time) plus the slowest agent per round."""
+        agent_sum = sum(sum(r) for r in self.rounds)
+        slowest = sum(max(r) for r in self.rounds if r)
+        return max(total - agent_sum, 0.0) + slowest
+
+
+@dataclass
+class _MethodTrace:
+    status: list[str] = field(default_factory=list)
+    iterations: list[int] = field(default_factory=list)
+    effective_iterations: list[float] = field(default_factory=list)
+    time_s: list[float] = field(default_factory=list)
+    setup_time_s: list[float] = field(default_factory=list)
+    parallel_time_s: list[float] = field(default_factory=list)
+    parallel_iterations: list[int] = field(default_factory=list)
+    critical_path_time_s: list[float] = field(default_factory=list)
+    flow_diff: list[float] = field(default_factory=list)
+    applied_flows: list[np.ndarray] = field(default_factory=list)
+    first_plan: np.ndarray | None = None
+    agent_routes: dict[str, int] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        def mean(values: Sequence[float]) -> float | None:
+            return float(np.mean(values)) if len(values) else None
+
+        statuses: dict[str, int] = {}
+        for s in self.status:
+            statuses[s] = statuses.get(s, 0) + 1
+        out: dict[str, Any] = {
+            "status": statuses,
+            "mean_iterations": mean(self.iterations),
+            "mean_effective_iterations": mean(self.effective_iterations),
+            "mean_time_s": mean(self.time_s),
+            "max_time_s": float(np.max(self.time_s)) if self.time_s else None,
+            "parallel_time_s": mean(self.parallel_time_s),
+            "critical_path_time_s": mean(self.critical_path_time_s),
+            "max_flow_diff": _finite_max(self.flow_diff),
+            "mean_setup_time_s": mean(self.setup_time_s),
+            "per_step": {
+                "iterations": list(self.iterations),
+                "effective_iterations": [round(v, 4) for v in self.effective_iterations],
+                "time_s": list(self.time_s),
+                "parallel_time_s": list(self.parallel_time_s),
+                "critical_path_time_s": list(self.critical_path_time_s),
+                "flow_diff": [v if np.isfinite(v) else None for v in self.flow_diff],
+            },
+        }
+        missing = int(np.sum(~np.isfinite(self.flow_diff))) if self.flow_diff else 0
+        if missing:
+            out["steps_without_solution"] = missing
+        if self.parallel_iterations and self.parallel_iterations != self.iterations:
+            out["per_step"]["parallel_iterations"] = list(self.parallel_iterations)
+        if self.agent_routes:
+            out["agent_routes"] = dict(self.agent_routes)
+        return out
+
+
+def _finite_max(values: Sequence[float]) -> float | None:
+    finite = [v for v in values if np.isfinite(v)]
+    return float(np.max(finite)) if finite else None
+
+
+def _flow_stop(layout: MpcLayout, reference: np.ndarray):
+    def stop(xs: list[np.ndarray]) -> bool:
+        return float(np.max(np.abs(layout.flows(xs) - reference))) < FLOW_TOL
+
+    return stop
+
+
+def _run_distributed(
+    method: str,
+    transport: AgentTransport,
+    problem: CoupledProblem,
+    layout: MpcLayout,
+    reference_flows: np.ndarray,
+    lam0: np.ndarray | None,
+    cfg: WaterBenchConfig,
+) -> SolveResult:
+    if method == "parametric":
+        settings = ParametricSettings(max_iterations=cfg.max_iterations)
+        return solve_parametric(transport, problem.n, settings, lam0=lam0)
+    if method == "lbfgs":
+        settings_l = LbfgsSettings(tol=0.0, max_iterations=cfg.max_iterations)
+        return solve_lbfgs(
+            transport, problem.n, settings_l, lam0=lam0,
+            primal_stop=_flow_stop(layout, reference_flows),
+        )
+    settings_a = AdmmSettings(tol=cfg.tol, max_iterations=cfg.admm_max_iterations)
+    return solve_admm(transport, problem.n, settings_a)
+
+
+def _flows_or_nan(layout: MpcLayout, result: SolveResult) -> np.ndarray | None:
+    if not result.x:
+        return None
+    try:
+        return layout.flows(result.x)
+    except ValueError:
+        return None
+
+
+class _StepRunner:
+    """The closed loop's solve callable: all methods on one QP; the centralized plan is applied."""
+
+    def __init__(self, cfg: WaterBenchConfig, layout: MpcLayout, bar: tqdm) -> None:
+        self.cfg = cfg
+        self.layout = layout
+        self.bar = bar
+        self.methods = [m for m in DISTRIBUTED if m in cfg.methods]
+        self.traces = {m: _MethodTrace() for m in ("centralized", *self.methods)}
+        self.warm: dict[str, np.ndarray] = {}
+        self.step = 0
+
+    def __call__(self, problem: CoupledProblem, warm: Any = None) -> tuple[list[np.ndarray], dict]:
+        layout = self.layout
+        self.bar.set_postfix_str(f"step {self.step + 1} centralized")
+        # The reference: PIQP at a tight tolerance (its default 1e-9 leaves flow errors
+        # up to 1e-4 m3/h on the ill-conditioned dwn3 QPs). The timed row is PIQP at its
+        # default tolerance, as a user would run it.
+        ref = solve_centralized(problem, solver="piqp", tol=REFERENCE_TOL)
+        if ref.status != "optimal":
+            ref = solve_centralized(problem, solver="piqp", tol=1e-10)
+        if ref.status != "optimal":
+            raise RuntimeError(f"centralized MPC step {self.step}: {ref.status} {ref.message}")
+        ref_flows = layout.flows(ref.x)
+        timed = solve_centralized(problem, solver="piqp")
+        tr = self.traces["centralized"]
+        tr.status.append(timed.status)
+        tr.iterations.append(int(timed.iterations))
+        tr.effective_iterations.append(float(timed.iterations))
+        tr.time_s.append(float(timed.solve_time_s))
+        tr.parallel_time_s.append(float(timed.solve_time_s))
+        tr.critical_path_time_s.append(float(timed.solve_time_s))
+        timed_flows = _flows_or_nan(layout, timed)
+        tr.flow_diff.append(
+            float(np.max(np.abs(timed_flows - ref_flows))) if timed_flows is not None else np.nan
+        )
+        tr.applied_flows.append(ref_flows[0])
+        if tr.first_plan is None:
+            tr.first_plan = ref_flows
+        self.bar.update(1)
+        for method in self.methods:
+            self.bar.set_postfix_str(f"step {self.step + 1} {method}")
+            self._one(method, problem, ref_flows)
+            self.bar.update(1)
+        self.step += 1
+        return ref.x, {}
+
+    def _one(self, method: str, problem: CoupledProblem, ref_flows: np.ndarray) -> None:
+        cfg, layout = self.cfg, self.layout
+        tr = self.traces[method]
+        lam0 = self.warm.get(method) if method != "admm" else None
+        t0 = time.perf_counter()
+        transport = TimedTransport(problem)
+        tr.setup_time_s.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        result = _run_distributed(method, transport, problem, layout, ref_flows, lam0, cfg)
+        total = time.perf_counter() - t0
+        tr.status.append(result.status)
+        tr.iterations.append(int(result.iterations))
+        tr.effective_iterations.append(float(result.effective_iterations))
+        tr.time_s.append(total)
+        tr.critical_path_time_s.append(transport.critical_path(total))
+        for name in transport.names:
+            for route, count in getattr(transport.agent(name), "stats", {}).items():
+                tr.agent_routes[route] = tr.agent_routes.get(route, 0) + int(count)
+        flows = _flows_or_nan(layout, result)
+        if flows is None:
+            tr.flow_diff.append(float("nan"))
+            tr.applied_flows.append(np.full(layout.n_actuators, np.nan))
+        else:
+            tr.flow_diff.append(float(np.max(np.abs(flows - ref_flows))))
+            tr.applied_flows.append(flows[0])
+            if tr.first_plan is None:
+                tr.first_plan = flows
+        if result.lam is not None and method != "admm":
+            self.warm[method] = shift_multipliers(result.lam, layout)
+        if cfg.workers > 1:
+            with ProcessPoolTransport(problem, cfg.workers) as pool:
+                # Start the workers (spawn, imports, agent set-up) before the clock runs.
+                pool.call("recenter", {name: () for name in pool.names})
+                t0 = time.perf_counter()
+                par = _run_distributed(method, pool, problem, layout, ref_flows, lam0, cfg)
+                tr.parallel_time_s.append(time.perf_counter() - t0)
+                tr.parallel_iterations.append(int(par.iterations))
+
+
+def _qp_size(net: Network, cfg: WaterBenchConfig, problem_vars: int, coupling: int) -> dict:
+    variables, constraints = build_centralized_size(net, cfg.horizon, verbose=False)
+    return {
+        "variables": variables,
+        "constraints": constraints,
+        "distributed_variables": problem_vars,
+        "coupling_rows": coupling,
+    }
+
+
+def run_water_bench(cfg: WaterBenchConfig) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Run the closed loop of ``cfg`` with every method.
+
+    Returns
+    -------
+    report : dict
+        The JSON report: ``network``, ``qp``, ``machine``, ``methods`` and notes.
+    raw : dict
+        Trajectories for the plots (``flows`` per method, ``traces``, ``layout``).
+    """
+    unknown = [m for m in cfg.methods if m not in METHODS]
+    if unknown:
+        raise ValueError(
+            f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}"
+        )
+    net = make_network(cfg.network, cfg.scale, cfg.seed)
+    n_agents = cfg.n_agents()
+    partition = auto_partition(net, n_agents)
+    builder = MpcBuilder(net, partition, horizon=cfg.horizon, weights=MpcWeights())
+    layout = builder.layout
+    sample = builder.build()
+    per_step = 1 + len([m for m in DISTRIBUTED if m in cfg.methods])
+    bar = tqdm(
+        total=cfg.steps * per_step, disable=not cfg.show_progress, file=sys.stderr,
+        desc=f"bench water {net.name} N={cfg.horizon}",
+    )
+    runner = _StepRunner(cfg, layout, bar)
+    start = time.perf_counter()
+    loop = simulate_closed_loop(
+        net, runner, hours=cfg.steps, horizon=cfg.horizon, partition=partition, seed=cfg.seed
+    )
+    wall = time.perf_counter() - start
+    bar.close()
+    machine = machine_description()
+    machine.update(
+        {
+            "workers": cfg.workers,
+            "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
+            "note": "shared machine: timings are noisy, compare methods as ratios of one run",
+        }
+    )
+    methods = {m: runner.traces[m].summary() for m in runner.traces}
+    ref_time = methods["centralized"]["mean_time_s"] or float("nan")
+    for m in DISTRIBUTED:
+        if m in methods and methods[m]["mean_time_s"] is not None:
+            methods[m]["time_over_centralized"] = methods[m]["mean_time_s"] / ref_time
+    flows_ref = np.array(runner.traces["centralized"].applied_flows)
+    report = {
+        "network": net.name,
+        "horizon": cfg.horizon,
+        "steps": cfg.steps,
+        "agents": n_agents,
+        "qp": _qp_size(net, cfg, sample.n_vars, sample.n_coupling),
+        "machine": machine,
+        "methods": methods,
+        "flow_range": float(np.ptp(flows_ref)) if flows_ref.size else 0.0,
+        "closed_loop": {
+            "cost": loop.cost,
+            "hard_violations": loop.hard_count,
+            "level_protection": loop.protection_count,
+            "wall_time_s": wall,
+        },
+        "notes": {
+            "time_s": "sequential: agents in this process, one after another",
+            "parallel_time_s": (
+                f"agents in {cfg.workers} worker processes (ProcessPoolTransport) on "
+                f"{machine['cpus']} cores; pool start-up excluded"
+                if cfg.workers > 1 else "not measured (--workers 1)"
+            ),
+            "critical_path_time_s": CRITICAL_PATH_NOTE,
+            "max_flow_diff": (
+                "max |flow - reference flow| over the planned horizon of every step, m3/h; "
+                f"reference: PIQP at tol {REFERENCE_TOL:g} (it also drives the plant)"
+            ),
+            "centralized": "PIQP at its default tolerance (1e-9), the timed baseline",
+            "lbfgs": f"stopped at max flow error < {FLOW_TOL} m3/h (report criterion)",
+            "admm": f"stopped at scaled residuals <= {cfg.tol} or {cfg.admm_max_iterations} rounds",
+            "warm_start": "parametric and lbfgs: previous step's multipliers shifted by one hour",
+        },
+    }
+    raw = {
+        "layout": layout,
+        "traces": runner.traces,
+        "net": net,
+    }
+    return report, raw
+
+
+def run_scale_sweep(cfg: WaterBenchConfig, scales: Sequence[int]) -> dict[str, Any]:
+    """:func:`run_water_bench` on ``scaled_network(k)`` for each ``k`` (report Figure 27)."""
+    cases = []
+    for k in scales:
+        report, _ = run_water_bench(replace(cfg, scale=k, agents=None if cfg.agents is None
+                                            else cfg.agents * k))
+        report["scale"] = k
+        cases.append(report)
+    return {"sweep": cases, "machine": cases[0]["machine"] if cases else machine_description()}
+
+
+# -- command line ---------------------------------------------------------------------------
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+    return value
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected integers separated by commas: {text}") from err
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"expected positive integers: {text}")
+    return values
+
+
+def _format_table(report: dict[str, Any]) -> str:
+    lines = [
+        f"{report['network']}: horizon {report['horizon']} h, {report['steps']} steps, "
+        f"{report['agents']} agents, QP {report['qp']['variables']} variables / "
+        f"{report['qp']['constraints']} constraints",
+    ]
+    head = (
+        f"{'method':<12} {'iters':>8} {'eff.':>8} {'seq. [s]':>9} {'par. [s]':>9} "
+        f"{'crit.* [s]':>10} {'max dflow':>10}  status"
+    )
+    lines += [head, "-" * len(head)]
+
+    def fmt(value: float | None, spec: str) -> str:
+        return "-" if value is None else format(value, spec)
+
+    for name, row in report["methods"].items():
+        lines.append(
+            f"{name:<12} {fmt(row['mean_iterations'], '.1f'):>8} "
+            f"{fmt(row['mean_effective_iterations'], '.1f'):>8} "
+            f"{fmt(row['mean_time_s'], '.4f'):>9} "
+            f"{fmt(row['parallel_time_s'], '.4f'):>9} "
+            f"{fmt(row['critical_path_time_s'], '.4f'):>10} "
+            f"{fmt(row['max_flow_diff'], '.1e'):>10}  {row['status']}"
+        )
+    lines.append(f"* critical path: {CRITICAL_PATH_NOTE}")
+    m = report["machine"]
+    lines.append(
+        f"machine: {m['processor']}, {m['cpus']} cpus, {m['workers']} workers, {m['platform']}"
+    )
+    return "\n".join(lines)
+
+
+def _config_from_args(args: argparse.Namespace) -> WaterBenchConfig:
+    methods = tuple(m for m in args.methods.split(",") if m)
+    if "centralized" not in methods:
+        methods = ("centralized", *methods)
+    return WaterBenchConfig(
+        network=args.network,
+        scale=args.scale,
+        horizon=args.horizon,
+        steps=args.steps,
+        agents=args.agents,
+        workers=args.workers,
+        methods=methods,
+        seed=args.seed,
+        tol=args.tol,
+        max_iterations=args.max_iterations,
+        admm_max_iterations=args.admm_max_iterations,
+        show_progress=not args.no_progress,
+    )
+
+
+def _cmd_bench_water(args: argparse.Namespace) -> int:
+    try:
+        cfg = _config_from_args(args)
+        unknown = [m for m in cfg.methods if m not in METHODS]
+        if unknown:
+            raise ValueError(f"unknown method(s): {', '.join(unknown)}")
+        if args.scale_sweep:
+            report = run_scale_sweep(cfg, args.scale_sweep)
+            raws = None
+        else:
+            report, raw = run_water_bench(cfg)
+            raws = raw
+    except ValueError as err:
+        if args.json:
+            print(json.dumps({"status": "error", "message": str(err)}))
+        else:
+            print(f"paracoord: error: {err}", file=sys.stderr)
+        return 2
+    if args.plots:
+        from coordinator import water_plots
+
+        paths = (
+            water_plots.plot_scale_sweep(report, args.plots)
+            if args.scale_sweep
+            else water_plots.write_plots(report, raws, args.plots)
+        )
+        print(f"plots: {', '.join(str(p) for p in paths)}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(report, indent=2, default=_json_default))
+    elif args.scale_sweep:
+        print("\n\n".join(_format_table(case) for case in report["sweep"]))
+    else:
+        print(_format_table(report))
+    return 0
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON serializable: {type(value).__name__}")
+
+
+def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``water`` target to ``paracoord bench``."""
+    b = bench_subparsers.add_parser(
+        "water", help="closed-loop water-network MPC: all methods per step (report sec. 5.6)"
+    )
+    b.add_argument("--network", choices=NETWORKS, default="medium")
+    b.add_argument("--scale", type=_positive_int, default=None,
+                   help="use scaled_network(K): K Barcelona-size copies")
+    b.add_argument("--horizon", type=_positive_int, default=24, help="MPC horizon in hours")
+    b.add_argument("--steps", type=_positive_int, default=3, help="closed-loop MPC steps")
+    b.add_argument("--agents", type=_positive_int, default=None,
+                   help="groups of tanks (default: dwn3 2, medium 4, barcelona 8 per copy)")
+    b.add_argument("--workers", type=int, default=2,
+                   help="worker processes of the parallel runs (1: skip them)")
+    b.add_argument("--methods", default=",".join(METHODS))
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--tol", type=float, default=1e-6, help="ADMM tolerance")
+    b.add_argument("--max-iterations", type=_positive_int, default=2000,
+                   help="round limit of parametric and L-BFGS")
+    b.add_argument("--admm-max-iterations", type=_positive_int, default=500)
+    b.add_argument("--scale-sweep", type=_int_list, default=None,
+                   help="run scaled_network(k) for each k (Figure 27), e.g. 1,2,4")
+    b.add_argument("--plots", default=None, help="directory for PNG plots")
+    b.add_argument("--json", action="store_true", help="print one JSON object")
+    b.add_argument("--no-progress", action="store_true")
+    b.set_defaults(func=_cmd_bench_water)

@@ -1,0 +1,61 @@
+"""``paracoord bench water``: the JSON report of a short dwn3 closed loop."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from coordinator.bench_water import shift_multipliers
+from coordinator.cli import main
+from plants.water import auto_partition, dwn3_network
+from plants.water.mpc import MpcBuilder
+
+pytestmark = pytest.mark.timeout(300)
+
+METHOD_KEYS = (
+    "mean_iterations",
+    "mean_effective_iterations",
+    "mean_time_s",
+    "parallel_time_s",
+    "critical_path_time_s",
+    "max_flow_diff",
+)
+
+
+def test_dwn3_closed_loop_report(capsys, tmp_path):
+    code = main([
+        "bench", "water", "--network", "dwn3", "--horizon", "6", "--steps", "3",
+        "--workers", "2", "--json", "--no-progress", "--plots", str(tmp_path),
+    ])
+    assert code == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["network"] == "dwn3"
+    assert set(report["qp"]) >= {"variables", "constraints"}
+    assert report["qp"]["variables"] > 0 and report["qp"]["constraints"] > 0
+    assert report["machine"]["cpus"] >= 1 and report["machine"]["workers"] == 2
+    assert set(report["methods"]) == {"centralized", "lbfgs", "admm", "parametric"}
+    for name, row in report["methods"].items():
+        for key in METHOD_KEYS:
+            assert key in row, (name, key)
+        assert len(row["per_step"]["time_s"]) == 3
+    assert "model" in report["notes"]["critical_path_time_s"]
+    param = report["methods"]["parametric"]
+    assert param["status"] == {"optimal": 3}
+    assert param["mean_effective_iterations"] <= param["mean_iterations"]
+    assert param["max_flow_diff"] <= 1e-4 * report["flow_range"]
+    # L-BFGS stops at the report's criterion: max flow error below 0.01 m3/h.
+    assert report["methods"]["lbfgs"]["max_flow_diff"] < 0.01
+    assert param["parallel_time_s"] > 0
+    assert {p.name for p in tmp_path.iterdir()} >= {"flows.png", "iterations_time.png"}
+
+
+def test_multipliers_shift_by_one_hour():
+    net = dwn3_network()
+    layout = MpcBuilder(net, auto_partition(net, 2), horizon=4).layout
+    n_int = layout.interactions.size
+    lam = np.arange(4 * n_int, dtype=float)
+    shifted = shift_multipliers(lam, layout).reshape(4, n_int)
+    np.testing.assert_array_equal(shifted[:3], lam.reshape(4, n_int)[1:])
+    np.testing.assert_array_equal(shifted[3], lam.reshape(4, n_int)[3])
