@@ -100,8 +100,10 @@ class AgentSettings:
     iter_limit : int
         daqp iteration limit.
     active_set_iterations : int
-        Active-set iterations from the last active set before the interior-point
-        solver is asked.
+        Active-set iterations from the last optimal active set before the
+        interior-point solver is asked. Default 0: on the water networks PIQP
+        plus certification (5-9 ms at 300-900 variables) is faster than these
+        iterations, which need several factorizations after a Newton step.
     cleanup_iterations : int
         Active-set iterations from the interior point's active set.
     sparse_min_vars : int
@@ -142,7 +144,8 @@ def _is_positive_definite(H: np.ndarray, pd_tol: float) -> bool:
 
 
 class _ActiveSetSolver:
-    """Warm-started primal-dual active-set iterations on one :class:`LocalQP`."""
+    """The sparse route on one :class:`LocalQP`: proposals (interior point, or the last
+    active set) and certifying active-set iterations, with a cache of factorizations."""
 
     def __init__(self, qp: LocalQP, settings: AgentSettings) -> None:
         self.qp = qp

@@ -19,6 +19,7 @@ from tqdm import tqdm
 from coordinator.api import solve
 from coordinator.result import SolveResult
 from plants.random_qp import random_problem
+from protocol.problem import CoupledProblem
 
 BENCH_METHODS = ("centralized", "parametric", "lbfgs", "admm")
 
@@ -127,6 +128,31 @@ def run_random_bench(
     return {
         "machine": machine_description(), "seed": seed, "kind": kind, "tol": tol, "cases": cases
     }
+
+
+def compare_on_problem(
+    problem: CoupledProblem,
+    methods: tuple[str, ...] = BENCH_METHODS,
+    tol: float = 1e-6,
+    max_iterations: int = 5000,
+    label: str = "",
+) -> dict[str, Any]:
+    """Every method on one given problem, as a one-case report for :func:`format_table`."""
+    reference = solve(problem, "centralized")
+    rows = {
+        method: _row(
+            reference if method == "centralized"
+            else solve(problem, method, tol=tol, max_iterations=max_iterations),
+            reference,
+        )
+        for method in methods
+    }
+    case = {
+        "subsystems": len(problem.subproblems), "label": label, "variables": problem.n_vars,
+        "constraints": problem.n_constraints, "coupling": problem.n_coupling, "methods": rows,
+        "ratios": _ratios(rows),
+    }
+    return {"machine": machine_description(), "tol": tol, "cases": [case]}
 
 
 def _ratios(rows: dict[str, Any]) -> dict[str, float | None]:

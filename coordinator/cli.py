@@ -101,19 +101,21 @@ def _cmd_bench_random(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    """The main job: the launcher when the service is installed, else an in-process table."""
-    try:
-        launcher = importlib.import_module("coordinator.launcher")
-    except ImportError:
-        launcher = None
-    code = EXIT_OK
-    if launcher is not None and hasattr(launcher, "run_demo"):
-        print("== Over the bus: router, coordinator and agents as separate processes ==")
-        code = int(launcher.run_demo(subsystems=6, size=10, agents=2, seed=1))
-        if code != EXIT_OK:
-            return code
-    print("\n== The same problem, every method in this process (ratios in one run) ==")
-    report = run_random_bench([6], 10, 12, seed=1, show_progress=False)
+    """The main job: Barcelona-size water MPC (10 h) over the bus, then every method in-process."""
+    from coordinator.bench_random import compare_on_problem
+    from coordinator.launcher import run_demo, water_problem
+
+    groups, agents, horizon = 8, 2, 10
+    problem = water_problem("barcelona", horizon, groups)
+    print(f"== Barcelona-size water network, {horizon} h MPC QP: {problem.n_vars} variables, "
+          f"{groups} local MPC agents in {agents} processes, over Zenoh ==")
+    code = int(run_demo(agents=agents, problem=problem))
+    if code != EXIT_OK:
+        return code
+    print("\n== The same QP, every method in this process (ratios in one run) ==")
+    report = compare_on_problem(
+        problem, methods=("centralized", "parametric", "lbfgs"), label=f"barcelona {horizon} h"
+    )
     print_report(report, as_json=False)
     return code
 

@@ -588,10 +588,12 @@ def run_launch(args: argparse.Namespace) -> int:
     return 0 if outcome.result.status == "optimal" else 3
 
 
-def run_demo(subsystems: int = 6, size: int = 10, agents: int = 2, seed: int = 1) -> int:
-    """``paracoord demo``: a random problem solved by router, coordinator and agent processes.
+def run_demo(subsystems: int = 6, size: int = 10, agents: int = 2, seed: int = 1,
+             problem: CoupledProblem | None = None) -> int:
+    """``paracoord demo``: a problem solved by router, coordinator and agent processes.
 
-    Prints the result table and checks the answer against the in-process solve.
+    ``problem`` defaults to a random one of ``subsystems`` x ``size``. Prints
+    the result table and checks the answer against the in-process solve.
     """
     import numpy as np
 
@@ -599,7 +601,8 @@ def run_demo(subsystems: int = 6, size: int = 10, agents: int = 2, seed: int = 1
     from coordinator.transport import InProcessTransport
     from plants.random_qp import random_problem
 
-    problem = random_problem(subsystems, size, 2 * subsystems, seed)
+    if problem is None:
+        problem = random_problem(subsystems, size, 2 * subsystems, seed)
     try:
         outcome = launch(problem, agents, progress=sys.stderr.isatty())
     except KeyboardInterrupt:
