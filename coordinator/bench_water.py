@@ -46,6 +46,7 @@ from coordinator.baselines.admm import AdmmSettings, solve_admm
 from coordinator.baselines.centralized import solve_centralized
 from coordinator.baselines.lbfgs import LbfgsSettings, solve_lbfgs
 from coordinator.bench_random import machine_description
+from coordinator.cli_args import int_list, positive_int
 from coordinator.parametric import ParametricSettings, solve_parametric
 from coordinator.result import SolveResult
 from coordinator.transport import AgentTransport, InProcessTransport, ProcessPoolTransport
@@ -491,23 +492,6 @@ def run_scale_sweep(cfg: WaterBenchConfig, scales: Sequence[int]) -> dict[str, A
 # -- command line ---------------------------------------------------------------------------
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
-    return value
-
-
-def _int_list(text: str) -> list[int]:
-    try:
-        values = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected integers separated by commas: {text}") from err
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"expected positive integers: {text}")
-    return values
-
-
 def _format_table(report: dict[str, Any]) -> str:
     lines = [
         f"{report['network']}: horizon {report['horizon']} h, {report['steps']} steps, "
@@ -610,21 +594,21 @@ def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
         "water", help="closed-loop water-network MPC: all methods per step (report sec. 5.6)"
     )
     b.add_argument("--network", choices=NETWORKS, default="medium")
-    b.add_argument("--scale", type=_positive_int, default=None,
+    b.add_argument("--scale", type=positive_int, default=None,
                    help="use scaled_network(K): K Barcelona-size copies")
-    b.add_argument("--horizon", type=_positive_int, default=24, help="MPC horizon in hours")
-    b.add_argument("--steps", type=_positive_int, default=3, help="closed-loop MPC steps")
-    b.add_argument("--agents", type=_positive_int, default=None,
+    b.add_argument("--horizon", type=positive_int, default=24, help="MPC horizon in hours")
+    b.add_argument("--steps", type=positive_int, default=3, help="closed-loop MPC steps")
+    b.add_argument("--agents", type=positive_int, default=None,
                    help="groups of tanks (default: dwn3 2, medium 4, barcelona 8 per copy)")
     b.add_argument("--workers", type=int, default=2,
                    help="worker processes of the parallel runs (1: skip them)")
     b.add_argument("--methods", default=",".join(METHODS))
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--tol", type=float, default=1e-6, help="ADMM tolerance")
-    b.add_argument("--max-iterations", type=_positive_int, default=2000,
+    b.add_argument("--max-iterations", type=positive_int, default=2000,
                    help="round limit of parametric and L-BFGS")
-    b.add_argument("--admm-max-iterations", type=_positive_int, default=500)
-    b.add_argument("--scale-sweep", type=_int_list, default=None,
+    b.add_argument("--admm-max-iterations", type=positive_int, default=500)
+    b.add_argument("--scale-sweep", type=int_list, default=None,
                    help="run scaled_network(k) for each k (Figure 27), e.g. 1,2,4")
     b.add_argument("--plots", default=None, help="directory for PNG plots")
     b.add_argument("--json", action="store_true", help="print one JSON object")

@@ -19,6 +19,7 @@ from collections.abc import Sequence
 
 from coordinator.api import CENTRALIZED_SOLVERS, METHODS, solve
 from coordinator.bench_random import BENCH_METHODS, print_report, run_random_bench
+from coordinator.cli_args import int_list, positive_int
 from protocol.validation import ProblemError
 
 EXIT_OK = 0
@@ -31,23 +32,6 @@ _PLUGINS = (
     ("coordinator.service_cli", "register", "register_bench"),
     ("coordinator.bench_water", None, "register_bench"),
 )
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
-    return value
-
-
-def _int_list(text: str) -> list[int]:
-    try:
-        values = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected integers separated by commas: {text}") from err
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"expected positive integers: {text}")
-    return values
 
 
 def _cmd_solve(args: argparse.Namespace) -> int:
@@ -141,27 +125,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=METHODS, default="parametric")
     p.add_argument("--solver", choices=CENTRALIZED_SOLVERS, default="piqp",
                    help="centralized solver (method centralized)")
-    p.add_argument("--workers", type=_positive_int, default=1,
+    p.add_argument("--workers", type=positive_int, default=1,
                    help="agent processes (1: agents in this process)")
     p.add_argument("--tol", type=float, default=1e-6,
                    help="scaled coupling tolerance of lbfgs/admm")
-    p.add_argument("--max-iterations", type=_positive_int, default=None)
+    p.add_argument("--max-iterations", type=positive_int, default=None)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_solve)
 
     bench = sub.add_parser("bench", help="benchmarks (comparison tables)")
     bench_sub = bench.add_subparsers(dest="target", metavar="TARGET")
     b = bench_sub.add_parser("random", help="all methods on seeded random decomposable QPs")
-    b.add_argument("--subsystems", type=_int_list, default=[10, 50, 200],
+    b.add_argument("--subsystems", type=int_list, default=[10, 50, 200],
                    help="subsystem counts, comma separated (default 10,50,200)")
-    b.add_argument("--size", type=_positive_int, default=20, help="variables per subsystem")
-    b.add_argument("--coupling", type=_positive_int, default=None,
+    b.add_argument("--size", type=positive_int, default=20, help="variables per subsystem")
+    b.add_argument("--coupling", type=positive_int, default=None,
                    help="coupling rows (default: the subsystem count)")
     b.add_argument("--seed", type=int, default=1)
     b.add_argument("--kind", default="generic", help="random family (plants.random_qp.KINDS)")
     b.add_argument("--methods", default=",".join(BENCH_METHODS))
     b.add_argument("--tol", type=float, default=1e-6)
-    b.add_argument("--max-iterations", type=_positive_int, default=5000)
+    b.add_argument("--max-iterations", type=positive_int, default=5000)
     b.add_argument("--json", action="store_true")
     b.add_argument("--no-progress", action="store_true")
     b.set_defaults(func=_cmd_bench_random)

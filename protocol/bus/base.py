@@ -88,6 +88,42 @@ class Declaration:
         self.close()
 
 
+class DeclarationTracker:
+    """What every bus implementation keeps: its open declarations, closed in reverse on close.
+
+    Subclasses call :meth:`_init_tracking` in ``__init__``, register every
+    declaration with :meth:`_track`, and release them with :meth:`_release_all`.
+    """
+
+    def _init_tracking(self) -> None:
+        self._lock = threading.Lock()
+        self._closed = False
+        self._decls: list[Declaration] = []
+
+    def _track(self, decl: Declaration) -> Declaration:
+        with self._lock:
+            if self._closed:
+                decl.close()
+                raise BusError("bus is closed")
+            self._decls.append(decl)
+        return decl
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BusError("bus is closed")
+
+    def _release_all(self) -> bool:
+        """Mark closed and close every declaration; False if it was closed already."""
+        with self._lock:
+            if self._closed:
+                return False
+            self._closed = True
+            decls, self._decls = self._decls, []
+        for decl in reversed(decls):
+            decl.close()
+        return True
+
+
 class PendingReply(ABC):
     """A request in flight."""
 

@@ -19,6 +19,7 @@ from protocol.bus.base import (
     BusError,
     BusTimeoutError,
     Declaration,
+    DeclarationTracker,
     FuturePending,
     Handler,
     ImmediateFailure,
@@ -56,7 +57,7 @@ class InProcessNetwork:
         return InProcessBus(self)
 
 
-class InProcessBus(Bus):
+class InProcessBus(DeclarationTracker, Bus):
     """In-memory :class:`~protocol.bus.base.Bus`.
 
     Parameters
@@ -68,25 +69,11 @@ class InProcessBus(Bus):
 
     def __init__(self, network: InProcessNetwork | None = None) -> None:
         self.network = network or InProcessNetwork()
-        self._mine: list[Declaration] = []
-        self._closed = False
-        self._lock = threading.Lock()
+        self._init_tracking()
 
     def session(self) -> InProcessBus:
         """Another bus on the same network (like a second Zenoh session)."""
         return InProcessBus(self.network)
-
-    def _track(self, decl: Declaration) -> Declaration:
-        with self._lock:
-            if self._closed:
-                decl.close()
-                raise BusError("bus is closed")
-            self._mine.append(decl)
-        return decl
-
-    def _check_open(self) -> None:
-        if self._closed:
-            raise BusError("bus is closed")
 
     # -- request/reply ------------------------------------------------------------
 
@@ -202,13 +189,7 @@ class InProcessBus(Bus):
     # -- lifetime -------------------------------------------------------------------------
 
     def close(self) -> None:
-        with self._lock:
-            if self._closed:
-                return
-            self._closed = True
-            mine, self._mine = self._mine, []
-        for decl in reversed(mine):
-            decl.close()
+        self._release_all()
 
 
 class _InProcessPending(FuturePending):

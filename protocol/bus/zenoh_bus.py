@@ -35,6 +35,7 @@ from protocol.bus.base import (
     BusError,
     BusTimeoutError,
     Declaration,
+    DeclarationTracker,
     Handler,
     ImmediateFailure,
     PendingReply,
@@ -201,7 +202,7 @@ class _ZenohPending(PendingReply):
             raise BusTimeoutError(f"no reply from {self.key!r} ({detail})")
 
 
-class ZenohBus(Bus):
+class ZenohBus(DeclarationTracker, Bus):
     """:class:`~protocol.bus.base.Bus` on a Zenoh session.
 
     Parameters
@@ -227,27 +228,13 @@ class ZenohBus(Bus):
         except Exception as exc:
             raise BusError(f"cannot open a Zenoh session as {self.options.describe()}: {exc}") \
                 from exc
-        self._lock = threading.Lock()
-        self._closed = False
-        self._decls: list[Declaration] = []
+        self._init_tracking()
         self._publishers: dict[str, Any] = {}
 
     @property
     def session(self) -> Any:
         """The underlying :class:`zenoh.Session`."""
         return self._session
-
-    def _track(self, decl: Declaration) -> Declaration:
-        with self._lock:
-            if self._closed:
-                decl.close()
-                raise BusError("bus is closed")
-            self._decls.append(decl)
-        return decl
-
-    def _check_open(self) -> None:
-        if self._closed:
-            raise BusError("bus is closed")
 
     # -- request/reply ------------------------------------------------------------
 
@@ -400,14 +387,10 @@ class ZenohBus(Bus):
     # -- lifetime -------------------------------------------------------------------------
 
     def close(self) -> None:
+        if not self._release_all():
+            return
         with self._lock:
-            if self._closed:
-                return
-            self._closed = True
-            decls, self._decls = self._decls, []
             pubs, self._publishers = list(self._publishers.values()), {}
-        for decl in reversed(decls):
-            decl.close()
         for pub in pubs:
             with contextlib.suppress(Exception):
                 pub.undeclare()
