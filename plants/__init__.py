@@ -3,7 +3,7 @@
 import os as _os
 
 # Agents factor many small dense matrices; BLAS threads only add spin-wait overhead there
-# (measured: 20 ms instead of 0.2 ms per piece on a busy 2-core machine), and parallelism
-# comes from agent processes. Must be set before numpy loads OpenBLAS; users may override.
+# (measured: 2.05 s instead of 0.15 s for the same 58 pieces on a busy 2-core machine);
+# parallelism comes from agent processes. Set before numpy loads OpenBLAS; users may override.
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     _os.environ.setdefault(_var, "1")
