@@ -181,6 +181,16 @@ def plot_scale_sweep(report: dict[str, Any], directory: str | Path) -> list[Path
         if name != "centralized" and all(v is not None for v in par):
             ax.loglog(sizes, par, ls="--", color=style.get("color"), marker=style.get("marker"),
                       label=f"{name} (parallel)")
+        if name == "parametric":
+            crit = [c["methods"][name]["critical_path_time_s"] for c in cases]
+            ax.loglog(sizes, crit, ls=":", color=style.get("color"),
+                      label="parametric (critical-path model)")
+        failed = [
+            i for i, c in enumerate(cases) if set(c["methods"][name]["status"]) != {"optimal"}
+        ]
+        if failed:
+            ax.plot([sizes[i] for i in failed], [seq[i] for i in failed], "kx", ms=10,
+                    label=f"{name}: stopped before its criterion")
     ax.set_xlabel("variables of the centralized QP")
     ax.set_ylabel("mean time per MPC step [s]")
     ax.set_title("Scaled Barcelona networks (" + ", ".join(f"{c['scale']}x" for c in cases) + ")")
