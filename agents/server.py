@@ -31,7 +31,7 @@ from agents.errors import AgentError
 from agents.local_agent import AgentSettings, LocalAgent
 from agents.support import coupling_support
 from protocol import keys
-from protocol.bus.base import Bus, Declaration, PeriodicPublisher, ReplyCache
+from protocol.bus.base import Bus, Declaration, PeriodicPublisher, ReplyCache, close_all
 from protocol.codec import CodecLimits, ProtocolError
 from protocol.convert import (
     apply_update,
@@ -339,11 +339,7 @@ class AgentServer:
     def close(self) -> None:
         """Withdraw the liveliness tokens first, then stop serving (idempotent)."""
         decls, self._decls = self._decls, []
-        for decl in reversed(decls):
-            try:
-                decl.close()
-            except Exception as exc:
-                log.debug("close failed: %s", exc)
+        close_all(decls)
 
     def __enter__(self) -> AgentServer:
         return self

@@ -52,6 +52,7 @@ from protocol.bus.base import (
     LatestValue,
     PeriodicPublisher,
     ReplyCache,
+    close_all,
 )
 from protocol.codec import CodecLimits, ProtocolError
 from protocol.convert import (
@@ -331,11 +332,7 @@ class CoordinatorService:
     def close(self) -> None:
         """Withdraw the liveliness token, stop serving (idempotent)."""
         decls, self._decls = self._decls, []
-        for decl in reversed(decls):
-            try:
-                decl.close()
-            except Exception as exc:
-                log.debug("close failed: %s", exc)
+        close_all(decls)
 
     def __enter__(self) -> CoordinatorService:
         return self

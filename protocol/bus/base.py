@@ -88,6 +88,15 @@ class Declaration:
         self.close()
 
 
+def close_all(decls: list[Declaration]) -> None:
+    """Close declarations newest first; a failing close is logged, never raised."""
+    for decl in reversed(decls):
+        try:
+            decl.close()
+        except Exception as exc:  # closing must go on for the others
+            logging.getLogger(__name__).debug("close failed: %s", exc)
+
+
 class DeclarationTracker:
     """What every bus implementation keeps: its open declarations, closed in reverse on close.
 
