@@ -241,6 +241,15 @@ class _MethodTrace:
                 "flow_diff": [v if np.isfinite(v) else None for v in self.flow_diff],
             },
         }
+        if len(self.iterations) > 1:
+            # Step 1 starts cold; the later ones are the warm-started closed loop.
+            out["warm_steps"] = {
+                "steps": len(self.iterations) - 1,
+                "mean_iterations": mean(self.iterations[1:]),
+                "mean_effective_iterations": mean(self.effective_iterations[1:]),
+                "mean_time_s": mean(self.time_s[1:]),
+                "parallel_time_s": mean(self.parallel_time_s[1:]),
+            }
         missing = int(np.sum(~np.isfinite(self.flow_diff))) if self.flow_diff else 0
         if missing:
             out["steps_without_solution"] = missing
@@ -437,6 +446,11 @@ def run_water_bench(cfg: WaterBenchConfig) -> tuple[dict[str, Any], dict[str, An
         if m in methods and methods[m]["mean_time_s"] is not None:
             methods[m]["time_over_centralized"] = methods[m]["mean_time_s"] / ref_time
     flows_ref = np.array(runner.traces["centralized"].applied_flows)
+    flow_range = float(np.ptp(flows_ref)) if flows_ref.size else 0.0
+    for summary in methods.values():
+        diff = summary["max_flow_diff"]
+        if diff is not None and flow_range > 0:
+            summary["max_flow_diff_over_range"] = diff / flow_range
     report = {
         "network": net.name,
         "horizon": cfg.horizon,
@@ -445,7 +459,7 @@ def run_water_bench(cfg: WaterBenchConfig) -> tuple[dict[str, Any], dict[str, An
         "qp": _qp_size(net, cfg, sample.n_vars, sample.n_coupling),
         "machine": machine,
         "methods": methods,
-        "flow_range": float(np.ptp(flows_ref)) if flows_ref.size else 0.0,
+        "flow_range": flow_range,
         "closed_loop": {
             "cost": loop.cost,
             "hard_violations": loop.hard_count,
@@ -500,7 +514,7 @@ def _format_table(report: dict[str, Any]) -> str:
     ]
     head = (
         f"{'method':<12} {'iters':>8} {'eff.':>8} {'seq. [s]':>9} {'par. [s]':>9} "
-        f"{'crit.* [s]':>10} {'max dflow':>10}  status"
+        f"{'crit.* [s]':>10} {'max dflow':>10} {'warm eff.':>9}  status"
     )
     lines += [head, "-" * len(head)]
 
@@ -514,9 +528,15 @@ def _format_table(report: dict[str, Any]) -> str:
             f"{fmt(row['mean_time_s'], '.4f'):>9} "
             f"{fmt(row['parallel_time_s'], '.4f'):>9} "
             f"{fmt(row['critical_path_time_s'], '.4f'):>10} "
-            f"{fmt(row['max_flow_diff'], '.1e'):>10}  {row['status']}"
+            f"{fmt(row['max_flow_diff'], '.1e'):>10} "
+            f"{fmt(row.get('warm_steps', {}).get('mean_effective_iterations'), '.1f'):>9}  "
+            f"{row['status']}"
         )
     lines.append(f"* critical path: {CRITICAL_PATH_NOTE}")
+    lines.append(
+        f"flow range {report['flow_range']:.4g} m3/h; warm eff.: mean over steps 2.. "
+        "(warm-started from the shifted multipliers)"
+    )
     m = report["machine"]
     lines.append(
         f"machine: {m['processor']}, {m['cpus']} cpus, {m['workers']} workers, {m['platform']}"

@@ -66,7 +66,7 @@ class DualModel:
     def add(self, piece: DualPiece) -> None:
         """Make a piece an agent sent the current piece of that agent."""
         cache = self._cache[piece.agent]
-        cache.insert(0, (piece, _Blocks(piece, self.rows[piece.agent])))
+        cache.insert(0, (piece, _Blocks(piece, self.rows[piece.agent], self.k)))
         del cache[self.cache_size :]
         self._dirty = True
 
@@ -120,40 +120,41 @@ class DualModel:
         current = [(name, c[0][1]) for name, c in self._cache.items() if c]
         have = {name for name, _ in current}
         self._without_piece = [name for name in self.names if name not in have]
-        cat = np.concatenate
         blocks = [b for _, b in current]
-        offsets = np.cumsum([0] + [b.region_k.size for b in blocks])
-        n_rows = int(offsets[-1])
-        if n_rows:
-            self._R = sp.csr_matrix(
-                (
-                    cat([b.r_vals for b in blocks]),
-                    (cat([b.r_rows + off for b, off in zip(blocks, offsets, strict=False)]),
-                     cat([b.r_cols for b in blocks])),
-                ),
-                shape=(n_rows, self.k),
-            )
-            self._k = cat([b.region_k for b in blocks])
+        sizes = [b.region_k.size for b in blocks]
+        if sum(sizes):
+            # Each piece's rows were converted once, when it arrived: stacking CSR blocks
+            # is a concatenation, not a re-sort of every agent's triplets.
+            self._R = sp.vstack([b.R for b in blocks], format="csr")
+            self._k = np.concatenate([b.region_k for b in blocks])
             owners = np.array([name for name, _ in current], dtype=object)
-            self._row_owner = np.repeat(owners, np.diff(offsets))
+            self._row_owner = np.repeat(owners, sizes)
         else:
             self._R = sp.csr_matrix((0, self.k))
             self._k = np.zeros(0)
             self._row_owner = np.zeros(0, dtype=object)
-        self._R_abs = abs(self._R)
-        if blocks:
-            neg_h = sp.csr_matrix(
-                (cat([b.h_vals for b in blocks]),
-                 (cat([b.h_rows for b in blocks]), cat([b.h_cols for b in blocks]))),
-                shape=(self.k, self.k),
-            )
-        else:
-            neg_h = sp.csr_matrix((self.k, self.k))
-        self._neg_hessian = neg_h.toarray() if self.k <= SPARSE_THRESHOLD else neg_h.tocsc()
-        self._neg_hessian_abs = abs(self._neg_hessian)
+        self._R_abs = None
         q = np.zeros(self.k)
-        for name, b in current:
-            q[self.rows[name]] += b.q
+        if self.k <= SPARSE_THRESHOLD:
+            neg_h = np.zeros((self.k, self.k))
+            for b in blocks:
+                neg_h[np.ix_(b.rows, b.rows)] += b.neg_q
+                q[b.rows] += b.q
+        else:
+            cat = np.concatenate
+            for b in blocks:
+                q[b.rows] += b.q
+            if blocks:
+                neg_h = sp.csc_matrix(
+                    (cat([b.neg_q.ravel() for b in blocks]),
+                     (cat([np.repeat(b.rows, b.rows.size) for b in blocks]),
+                      cat([np.tile(b.rows, b.rows.size) for b in blocks]))),
+                    shape=(self.k, self.k),
+                )
+            else:
+                neg_h = sp.csc_matrix((self.k, self.k))
+        self._neg_hessian = neg_h
+        self._neg_hessian_abs = abs(neg_h)
         self._q = q
         self._c = float(sum(b.c for b in blocks))
         self._dirty = False
@@ -191,6 +192,8 @@ class DualModel:
         self._assemble()
         if not self._R.shape[0]:
             return np.inf
+        if self._R_abs is None:
+            self._R_abs = abs(self._R)
         rate = self._R @ d
         slack = np.maximum(self._k - self._R @ lam, 0.0)
         moving = rate > 1e-14 * (1.0 + self._R_abs @ np.abs(d))
@@ -200,20 +203,20 @@ class DualModel:
 
 
 class _Blocks:
-    """A piece's region and Hessian as coordinate lists in global coupling rows."""
+    """A piece in global coupling rows: its region as a CSR block, its Hessian block."""
 
-    __slots__ = ("c", "h_cols", "h_rows", "h_vals", "q", "r_cols", "r_rows", "r_vals", "region_k")
+    __slots__ = ("R", "c", "neg_q", "q", "region_k", "rows")
 
-    def __init__(self, piece: DualPiece, rows: np.ndarray) -> None:
-        rr, cc = np.nonzero(piece.region_H)
-        self.r_rows = rr
-        self.r_cols = rows[cc]
-        self.r_vals = piece.region_H[rr, cc]
+    def __init__(self, piece: DualPiece, rows: np.ndarray, k: int) -> None:
+        region = sp.csr_matrix(piece.region_H)
+        self.R = sp.csr_matrix(
+            (region.data, rows[region.indices], region.indptr), shape=(region.shape[0], k)
+        )
+        if np.any(np.diff(rows) < 0):
+            self.R.sort_indices()
         self.region_k = piece.region_k
-        t = rows.size
-        self.h_rows = np.repeat(rows, t)
-        self.h_cols = np.tile(rows, t)
-        self.h_vals = -piece.Q.ravel()
+        self.rows = rows
+        self.neg_q = -np.asarray(piece.Q, dtype=float)
         self.q = piece.q
         self.c = piece.c
 

@@ -53,7 +53,12 @@ class ParametricSettings:
         damping (follows directions without curvature to the next kink).
     certificate_every : int
         While the coupling residual stalls, ask the agents for an infeasibility
-        certificate (support values) every this many Newton steps.
+        certificate (support values) every this many Newton steps, the first
+        time and then only after ``max|lambda|`` has grown by ``certificate_growth``.
+    certificate_growth : float
+        Growth of ``1 + max|lambda|`` since the last certificate request that
+        allows the next one (an infeasible coupling makes lambda diverge along
+        a ray; a feasible one that merely stalls is not asked again and again).
     max_prox_rounds : int
         Proximal re-centring rounds when some agent's Hessian is singular.
     prox_tol : float
@@ -73,6 +78,7 @@ class ParametricSettings:
     max_hessian_reg: float = 1e-2
     max_free_steps: int = 50
     certificate_every: int = 10
+    certificate_growth: float = 2.0
     radius_growth: float = 4.0
     light_damping_every: int = 5
     max_prox_rounds: int = 100
@@ -138,6 +144,7 @@ class ParametricCoordinator:
         self._last_step = 0.0
         self._radius: float | None = None
         self._farkas_direction: np.ndarray | None = None
+        self._certified_size: float | None = None
 
     # -- agent rounds -------------------------------------------------------------
 
@@ -198,7 +205,7 @@ class ParametricCoordinator:
                 best_residual, stalled = residual, 0
             else:
                 stalled += 1
-            if stalled and stalled % s.certificate_every == 0:
+            if stalled and stalled % s.certificate_every == 0 and self._may_diverge(lam):
                 self._certify_infeasible(lam, grad, counters)
             if stalled and stalled % s.light_damping_every == 0:
                 # The residual stalls where the dual is (locally) linear, e.g. when the
@@ -245,6 +252,15 @@ class ParametricCoordinator:
                     f"coupling multipliers exceed {s.divergence_bound:g}: the dual is "
                     "unbounded, the coupling constraints cannot be met"
                 )
+
+    def _may_diverge(self, lam: np.ndarray) -> bool:
+        """Whether a certificate request is due: the first one, or lambda grew since the last."""
+        size = 1.0 + float(np.max(np.abs(lam), initial=0.0))
+        last = self._certified_size
+        if last is not None and size < self.settings.certificate_growth * last:
+            return False
+        self._certified_size = size
+        return True
 
     def _certify_infeasible(self, lam: np.ndarray, grad: np.ndarray, counters: _Counters) -> None:
         """Ask the agents for support values; raise if they prove the coupling infeasible.
