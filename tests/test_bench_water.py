@@ -59,3 +59,24 @@ def test_multipliers_shift_by_one_hour():
     shifted = shift_multipliers(lam, layout).reshape(4, n_int)
     np.testing.assert_array_equal(shifted[:3], lam.reshape(4, n_int)[1:])
     np.testing.assert_array_equal(shifted[3], lam.reshape(4, n_int)[3])
+
+
+@pytest.mark.parametrize(("network", "horizon", "steps"), [("medium", 6, 3), ("barcelona", 4, 2)])
+def test_parametric_flows_match_centralized_every_step(capsys, network, horizon, steps):
+    code = main([
+        "bench", "water", "--network", network, "--horizon", str(horizon), "--steps",
+        str(steps), "--methods", "centralized,parametric", "--workers", "1", "--json",
+        "--no-progress",
+    ])
+    assert code == 0
+    report = json.loads(capsys.readouterr().out)
+    param = report["methods"]["parametric"]
+    assert param["status"] == {"optimal": steps}
+    diffs = param["per_step"]["flow_diff"]
+    assert len(diffs) == steps
+    assert max(diffs) <= 1e-4 * report["flow_range"], diffs
+    assert param["max_flow_diff_over_range"] <= 1e-4
+    warm = param["warm_steps"]
+    assert warm["steps"] == steps - 1
+    assert warm["mean_effective_iterations"] <= warm["mean_iterations"]
+    assert report["closed_loop"]["hard_violations"] == 0
