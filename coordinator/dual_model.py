@@ -54,6 +54,7 @@ class DualModel:
         # Per agent: newest first, each piece with its blocks in global coordinates.
         self._cache: dict[str, list[tuple[DualPiece, _Blocks]]] = {name: [] for name in self.names}
         self._dirty = True
+        self._pattern = _HessianPattern(self.rows, self.k) if self.k > SPARSE_THRESHOLD else None
 
     # -- pieces ----------------------------------------------------------------------
 
@@ -141,18 +142,10 @@ class DualModel:
                 neg_h[np.ix_(b.rows, b.rows)] += b.neg_q
                 q[b.rows] += b.q
         else:
-            cat = np.concatenate
+            assert self._pattern is not None
             for b in blocks:
                 q[b.rows] += b.q
-            if blocks:
-                neg_h = sp.csc_matrix(
-                    (cat([b.neg_q.ravel() for b in blocks]),
-                     (cat([np.repeat(b.rows, b.rows.size) for b in blocks]),
-                      cat([np.tile(b.rows, b.rows.size) for b in blocks]))),
-                    shape=(self.k, self.k),
-                )
-            else:
-                neg_h = sp.csc_matrix((self.k, self.k))
+            neg_h = self._pattern.assemble([(name, b.neg_q) for name, b in current])
         self._neg_hessian = neg_h
         self._neg_hessian_abs = abs(neg_h)
         self._q = q
@@ -208,17 +201,51 @@ class _Blocks:
     __slots__ = ("R", "c", "neg_q", "q", "region_k", "rows")
 
     def __init__(self, piece: DualPiece, rows: np.ndarray, k: int) -> None:
-        region = sp.csr_matrix(piece.region_H)
+        # Columns in increasing global order, so that the CSR indices come out sorted.
+        order = np.argsort(rows, kind="stable")
+        region = sp.csr_matrix(piece.region_H[:, order])
         self.R = sp.csr_matrix(
-            (region.data, rows[region.indices], region.indptr), shape=(region.shape[0], k)
+            (region.data, rows[order][region.indices], region.indptr),
+            shape=(region.shape[0], k),
         )
-        if np.any(np.diff(rows) < 0):
-            self.R.sort_indices()
         self.region_k = piece.region_k
         self.rows = rows
         self.neg_q = -np.asarray(piece.Q, dtype=float)
         self.q = piece.q
         self.c = piece.c
+
+
+class _HessianPattern:
+    """The fixed sparsity of ``-sum_i Q_i``: the union of the blocks ``rows_i x rows_i``.
+
+    Every agent's block lands on precomputed positions of one CSC data array, so
+    summing the current pieces is one ``bincount`` instead of a sort of triplets.
+    """
+
+    def __init__(self, rows: Mapping[str, np.ndarray], k: int) -> None:
+        names = list(rows)
+        keys = [
+            np.tile(r, r.size) * k + np.repeat(r, r.size) for r in (rows[n] for n in names)
+        ]  # column-major key of entry (rows[a], rows[b]), a the slow index
+        unique, inverse = np.unique(np.concatenate(keys) if keys else np.zeros(0, int),
+                                    return_inverse=True)
+        self.k = k
+        self.indices = unique % k
+        self.indptr = np.searchsorted(unique // k, np.arange(k + 1))
+        offsets = np.cumsum([0] + [key.size for key in keys])
+        self.positions = {
+            name: inverse[offsets[i] : offsets[i + 1]] for i, name in enumerate(names)
+        }
+
+    def assemble(self, blocks: list[tuple[str, np.ndarray]]) -> sp.csc_matrix:
+        """The CSC matrix of the sum of the given ``(agent, -Q_i)`` blocks."""
+        if blocks:
+            pos = np.concatenate([self.positions[name] for name, _ in blocks])
+            vals = np.concatenate([neg_q.ravel() for _, neg_q in blocks])
+            data = np.bincount(pos, weights=vals, minlength=self.indices.size)
+        else:
+            data = np.zeros(self.indices.size)
+        return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.k, self.k))
 
 
 def newton_direction(
