@@ -512,9 +512,11 @@ class ActiveSetKKT:
         U = np.zeros((nF + w, t))
         U[:nF] = -MT[self.F]
         if nF and c:
-            HFf = qp.H[self.F][:, self.fi]
-            GFg = qp.GT[self.F][:, self.gen]
-            U[:nF, cols] -= HFf @ Z + GFg @ UG
+            # H[F][:, free] Z + G'[F][:, gen] U_G, as products with zero-padded full
+            # blocks: one sparse-dense product each instead of two sparse slicings.
+            Ug = np.zeros((qp.G.shape[0], c))
+            Ug[self.gen] = UG
+            U[:nF, cols] -= (qp.H @ X[:, cols])[self.F] + (qp.GT @ Ug)[self.F]
         U[nF:, cols] = UG
         uF0 = -(qp.H @ x0 + f + qp.GT @ uR0)[self.F]
         u0 = np.concatenate([uF0, uR0[self.gen]])
@@ -609,7 +611,8 @@ def kkt_piece(kkt: ActiveSetKKT, f: np.ndarray, tol: float) -> tuple[PieceData, 
     X, x0 = law.X, law.x0
     fi = kkt.fi
     t = X.shape[1]
-    Mc = qp.M[:, fi] @ Z if fi.size else np.zeros((t, 0))
+    Xc = X[:, cols]  # zero outside the free rows
+    Mc = qp.M @ Xc
     Q = np.zeros((t, t))
     Q[:, cols] = Mc
     Q = 0.5 * (Q + Q.T)
@@ -621,9 +624,8 @@ def kkt_piece(kkt: ActiveSetKKT, f: np.ndarray, tol: float) -> tuple[PieceData, 
     inactive_gen = np.ones(qp.G.shape[0], dtype=bool)
     inactive_gen[kkt.gen] = False
     ig = np.flatnonzero(inactive_gen)
-    Gi = qp.G[ig]
-    CZ = np.vstack([Z, Gi[:, fi] @ Z]) if ig.size else Z
-    Cx0 = np.concatenate([x0[fi], Gi @ x0]) if ig.size else x0[fi]
+    CZ = np.vstack([Z, (qp.G @ Xc)[ig]]) if ig.size else Z
+    Cx0 = np.concatenate([x0[fi], (qp.G @ x0)[ig]]) if ig.size else x0[fi]
     rows = np.concatenate([fi, n + ig])
     bu, bl = qp.bu[rows], qp.bl[rows]
     up = np.isfinite(bu)
