@@ -136,15 +136,13 @@ class DualModel:
             self._row_owner = np.zeros(0, dtype=object)
         self._R_abs = None
         q = np.zeros(self.k)
-        if self.k <= SPARSE_THRESHOLD:
+        for b in blocks:
+            q[b.rows] += b.q
+        if self._pattern is None:
             neg_h = np.zeros((self.k, self.k))
             for b in blocks:
                 neg_h[np.ix_(b.rows, b.rows)] += b.neg_q
-                q[b.rows] += b.q
         else:
-            assert self._pattern is not None
-            for b in blocks:
-                q[b.rows] += b.q
             neg_h = self._pattern.assemble([(name, b.neg_q) for name, b in current])
         self._neg_hessian = neg_h
         self._neg_hessian_abs = abs(neg_h)
