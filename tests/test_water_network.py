@@ -394,3 +394,9 @@ def test_synthetic_demand_is_seeded_noise_around_the_pattern(medium):
     assert abs(ratio.mean() - 1.0) < 0.02
     assert 0.07 < ratio.std() < 0.13
     assert np.all(a >= 0)
+
+
+def test_synthetic_demand_of_an_hour_does_not_depend_on_the_length(medium):
+    short = synthetic_demand(medium, 24 * 22, seed=5)
+    long = synthetic_demand(medium, 24 * 30, seed=5)
+    np.testing.assert_array_equal(long[: short.shape[0]], short)

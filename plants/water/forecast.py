@@ -54,9 +54,11 @@ def synthetic_demand(
     if noise < 0:
         raise ValueError(f"noise must be >= 0, got {noise}")
     rng = np.random.default_rng(seed)
+    # The initial state first, then one row per hour: hour h gets the same noise
+    # however many hours are asked for.
+    prev = noise * rng.standard_normal(net.n_demands)
     z = rng.standard_normal((hours, net.n_demands))
     e = np.empty_like(z)
-    prev = noise * rng.standard_normal(net.n_demands)
     gain = np.sqrt(1.0 - correlation**2) * noise
     for h in range(hours):
         prev = correlation * prev + gain * z[h]
