@@ -321,12 +321,14 @@ class ParametricCoordinator:
         if t * d_norm > reach:
             t = max(reach / d_norm, lo * (1.0 + 1e-6))
         first = True
-        # Slope at the end of the exact segment [0, lo] of the current model.
+        # Slope and value increase at the end of the exact segment [0, lo] of the model.
         lo_slope = slope + lo * curvature
+        lo_value = lo * slope + 0.5 * lo * lo * curvature
         for _ in range(60):
             trial = lam + t * d
             self._ensure(trial, counters)
-            if model.value(trial) >= value + s.armijo * t * slope:
+            trial_value = model.value(trial) - value
+            if trial_value >= s.armijo * t * slope:
                 self._last_step = t * d_norm
                 grow = s.radius_growth if first else 1.0
                 self._radius = grow * self._last_step
@@ -334,7 +336,12 @@ class ParametricCoordinator:
             first = False
             trial_slope = float(model.gradient(trial) @ d)
             if lo_slope > trial_slope:
-                t_new = lo + lo_slope * (t - lo) / (lo_slope - trial_slope)
+                # Where the tangents at lo and at the trial meet: the maximizer of the
+                # cutting-plane model, an upper bound of the concave dual. On a kinked
+                # dual it lands near the kink, where the slope secant overshoots.
+                t_new = (trial_value - trial_slope * t - lo_value + lo_slope * lo) / (
+                    lo_slope - trial_slope
+                )
             else:
                 t_new = 0.5 * (lo + t)
             width = t - lo
