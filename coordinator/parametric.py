@@ -79,7 +79,7 @@ class ParametricSettings:
     max_free_steps: int = 50
     certificate_every: int = 10
     certificate_growth: float = 2.0
-    radius_growth: float = 4.0
+    radius_growth: float = 2.0
     light_damping_every: int = 5
     max_prox_rounds: int = 100
     prox_tol: float = 1e-8
