@@ -148,6 +148,7 @@ class DualModel:
         self._neg_hessian_abs = abs(neg_h)
         self._q = q
         self._c = float(sum(b.c for b in blocks))
+        self._c_abs = float(sum(abs(b.c) for b in blocks))
         self._dirty = False
 
     # -- evaluation (current pieces) ----------------------------------------------------
@@ -167,6 +168,14 @@ class DualModel:
         self._assemble()
         terms = self._neg_hessian_abs @ np.abs(lam) + np.abs(self._q)
         return float(np.max(terms, initial=0.0))
+
+    def value_scale(self, lam: np.ndarray) -> float:
+        """Size of the terms summed into the dual value (its rounding level is ``eps`` times it)."""
+        self._assemble()
+        a = np.abs(lam)
+        return float(
+            0.5 * a @ (self._neg_hessian_abs @ a) + np.abs(self._q - self.n) @ a + self._c_abs
+        )
 
     def negative_hessian(self) -> np.ndarray | sp.csc_matrix:
         """``-sum_i Q_i`` scattered to global rows (positive semidefinite)."""

@@ -41,6 +41,9 @@ class ParametricSettings:
         the exact test fails only by rounding.
     armijo : float
         Sufficient-increase constant of the line search.
+    value_noise : float
+        Relative rounding level of the dual value: a trial whose value falls by
+        less than this times the size of the value's terms counts as no loss.
     hessian_reg, max_hessian_reg : float
         Floor and ceiling of the relative regularization of the dual Hessian; in
         between it equals the scaled coupling residual.
@@ -74,6 +77,7 @@ class ParametricSettings:
     region_tol: float = 1e-9
     gradient_tol: float = 1e-10
     armijo: float = 1e-4
+    value_noise: float = 1e-12
     hessian_reg: float = 1e-9
     max_hessian_reg: float = 1e-2
     max_free_steps: int = 50
@@ -105,7 +109,11 @@ class _InfeasibleError(Exception):
 
 
 class _IterationLimitError(Exception):
-    """The round limit was reached."""
+    """The round limit was reached, or the search cannot progress (the message says which)."""
+
+
+#: Consecutive line searches ending on a region boundary without a step.
+_MAX_DEAD_ENDS = 5
 
 
 ProgressCallback = Callable[[dict[str, Any]], None]
@@ -145,6 +153,7 @@ class ParametricCoordinator:
         self._radius: float | None = None
         self._farkas_direction: np.ndarray | None = None
         self._certified_size: float | None = None
+        self._dead_ends = 0
 
     # -- agent rounds -------------------------------------------------------------
 
@@ -328,7 +337,12 @@ class ParametricCoordinator:
             trial = lam + t * d
             self._ensure(trial, counters)
             trial_value = model.value(trial) - value
-            if trial_value >= s.armijo * t * slope:
+            # Near the optimum the predicted gain falls to the rounding level of the dual
+            # value; a trial that loses no more than that is taken, or the search would
+            # shrink towards a region boundary forever without asking any agent.
+            noise = s.value_noise * max(model.value_scale(trial), abs(value))
+            if trial_value >= s.armijo * t * slope - noise:
+                self._dead_ends = 0
                 self._last_step = t * d_norm
                 grow = s.radius_growth if first else 1.0
                 self._radius = grow * self._last_step
@@ -349,7 +363,18 @@ class ParametricCoordinator:
             if width <= 1e-12 * max(1.0, t):
                 break
         # The exact model guarantees increase just inside the first region boundary.
-        t = lo * (1.0 - 1e-9) if lo > 0 else 1e-9
+        if lo > 0:
+            t = lo * (1.0 - 1e-9)
+        else:
+            # On a boundary with no trial accepted, a tiny step changes nothing: after a
+            # few of these in a row the search is stuck, and the solve must say so.
+            self._dead_ends += 1
+            if self._dead_ends >= _MAX_DEAD_ENDS:
+                raise _IterationLimitError(
+                    "the line search is stuck on a region boundary (no trial increases "
+                    "the dual beyond its rounding level)"
+                )
+            t = 1e-9
         trial = lam + t * d
         self._last_step = t * d_norm
         self._radius = self._last_step
@@ -403,10 +428,10 @@ class ParametricCoordinator:
             return self._finish(status, lam, {}, counters, start, str(err))
         except _InfeasibleError as err:
             return self._finish("infeasible", lam, {}, counters, start, str(err))
-        except _IterationLimitError:
+        except _IterationLimitError as err:
             return self._finish(
                 "max_iterations", lam, {}, counters, start,
-                f"no exact optimum within {self.settings.max_iterations} rounds",
+                str(err) or f"no exact optimum within {self.settings.max_iterations} rounds",
             )
         result = self._finish("optimal", lam, reports, counters, start, "")
         result.info["proximal_rounds"] = prox_rounds

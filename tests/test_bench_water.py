@@ -80,3 +80,16 @@ def test_parametric_flows_match_centralized_every_step(capsys, network, horizon,
     assert warm["steps"] == steps - 1
     assert warm["mean_effective_iterations"] <= warm["mean_iterations"]
     assert report["closed_loop"]["hard_violations"] == 0
+
+
+def test_medium_24h_step_on_a_degenerate_boundary_is_solved(capsys):
+    # Step 10 of this loop once left the line search shrinking towards a region
+    # boundary at the rounding level of the dual value, without asking any agent.
+    code = main([
+        "bench", "water", "--network", "medium", "--horizon", "24", "--steps", "10",
+        "--methods", "centralized,parametric", "--workers", "1", "--json", "--no-progress",
+    ])
+    assert code == 0
+    param = json.loads(capsys.readouterr().out)["methods"]["parametric"]
+    assert param["status"] == {"optimal": 10}
+    assert max(param["per_step"]["iterations"]) < 100
