@@ -188,6 +188,32 @@ def test_singular_hessian_is_regularized_and_reported():
     assert agent.piece(np.zeros(agent.rows.size)).regularized
 
 
+def test_positive_definiteness_is_judged_relative_to_the_hessian():
+    """A PD Hessian with small entries (water MPC costs are ~1e-3) is not regularized,
+    and a singular one is, at any scale. Scaling cost and lambda by ``s`` scales the
+    dual by ``s`` and keeps its gradient: the small problem's piece must show it."""
+    problem = random_problem(2, 10, 3, seed=2, kind="generic")
+    sub = problem.subproblems[0]
+    H = as_dense(sub.H)
+    assert np.linalg.eigvalsh(H)[0] > 1e-3 * np.max(np.diag(H))
+    agent = LocalAgent(sub)
+    lam = np.full(agent.rows.size, 0.1)
+    value, grad, _x = _local_dual(sub, agent.rows, lam)
+    piece = agent.piece(lam)
+    assert abs(piece.value - value) <= 1e-8 * (1.0 + abs(value))
+    for scale in (1e-4, 1e-11):
+        small = dataclasses.replace(sub, H=scale * H, f=scale * np.asarray(sub.f))
+        agent = LocalAgent(small)
+        assert not agent.regularized, scale
+        assert agent.proximal_weight == 0.0
+        small_piece = agent.piece(scale * lam)
+        assert abs(small_piece.value - scale * value) <= 1e-8 * scale * (1.0 + abs(value))
+        assert np.allclose(small_piece.gradient, grad, rtol=1e-7, atol=1e-8)
+    singular = random_problem(2, 10, 3, seed=5, kind="psd").subproblems[0]
+    tiny = dataclasses.replace(singular, H=1e-11 * as_dense(singular.H))
+    assert LocalAgent(tiny).regularized
+
+
 def test_bad_requests_are_clear_errors():
     agent = _agents("generic", 0)[0]
     with pytest.raises(AgentError, match="lambda has shape"):
@@ -246,3 +272,28 @@ def test_failed_homotopy_from_a_loose_interior_point_restarts_from_a_tight_one(m
                         lambda self, kkt, g: (_ for _ in ()).throw(HomotopyError("planted")))
     with pytest.raises(AgentError, match="no optimal active set found"):
         fresh.piece(lam)
+
+
+def test_interior_point_that_runs_out_of_iterations_retries_with_cost_scaling(monkeypatch):
+    """PIQP without cost scaling ran out of iterations on EPANET Net6's agents (costs
+    ~1e-3, bounds ~1e3); the proposal is then asked again with PIQP's cost scaling."""
+    import piqp
+
+    from agents.qp.path_solver import PathSolver
+
+    agent = _agents("generic", 3)[0]
+    lam = np.random.default_rng(3).normal(size=agent.rows.size)
+    seen: list[bool] = []
+    real_solve = PathSolver._ipm_solve
+
+    def unscaled_runs_out(self, tol):
+        scaled = bool(self._ipm.settings.preconditioner_scale_cost)
+        seen.append(scaled)
+        return real_solve(self, tol) if scaled else piqp.PIQP_MAX_ITER_REACHED
+
+    monkeypatch.setattr(PathSolver, "_ipm_solve", unscaled_runs_out)
+    piece = agent.piece(lam)
+    assert seen == [False, True]
+    value, grad, _x = _local_dual(agent.subproblem, agent.rows, lam)
+    assert abs(piece.value - value) <= 1e-8 * (1.0 + abs(value))
+    assert np.allclose(piece.gradient, grad, rtol=1e-7, atol=1e-8)

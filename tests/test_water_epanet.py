@@ -306,6 +306,26 @@ def test_closed_loop_parametric_equals_piqp_every_step(imported, name, groups):
     assert loop.hard_count == 0, loop.hard_messages
 
 
+@pytest.mark.slow
+def test_skeletonized_ky12_day_ahead_qp_is_exact_without_proximal_rounds():
+    """A network of the standard set (Kentucky 12, 2,347 junctions): its MPC costs are of
+    order 1e-3, and agents once judged such Hessians singular and crawled through
+    proximal rounds (500 rounds without an optimum); the parametric flows must equal
+    PIQP's at 1e-6 of the flow range."""
+    net, _ = import_inp(shipped_inp("ky12"), ImportOptions(skeletonize=0.3048))
+    part = graph_partition(net, 8)
+    builder = MpcBuilder(net, part, horizon=24)
+    problem = builder.build()
+    ref = solve_centralized(problem, solver="piqp", tol=1e-10)  # 1e-12: no convergence
+    assert ref.status == "optimal", ref.message
+    par = solve(problem, "parametric", max_iterations=150)
+    assert par.status == "optimal", par.message
+    assert par.info.get("proximal_rounds", 0) == 0
+    ref_flows = builder.layout.flows(ref.x)
+    diff = float(np.max(np.abs(builder.layout.flows(par.x) - ref_flows)))
+    assert diff <= 1e-6 * float(np.ptp(ref_flows))
+
+
 # ------------------------------------------------------------------- CLI, sources
 
 

@@ -43,6 +43,8 @@ __all__ = ["ActiveSetState", "HomotopyError", "PathSegment", "follow", "warm_sta
 _STALL_FACTOR = 2
 #: Relative size of ``c' P c`` below which a joining row depends on the active rows.
 _DEPENDENCE_TOL = 1e-10
+#: Relative rounding of a row's rate ``c' dx`` (times ``|c|_1 max|dx|``).
+_RATE_ROUNDING = 1e-12
 
 
 class HomotopyError(RuntimeError):
@@ -221,7 +223,8 @@ def follow(
                 segments[-1].t1 = t
             return ActiveSetState(kkt, x, mu), segments, t, changes
         step, row, joins, upper = rays.ratio_test(kkt, in_active, Cx, Cdx, mu, dmu, t,
-                                                  t_end - t)
+                                                  t_end - t, float(np.max(np.abs(dx),
+                                                                          initial=0.0)))
         if row < 0:
             x = x + (t_end - t) * dx
             mu = mu + (t_end - t) * dmu
@@ -292,17 +295,21 @@ class _RayData:
         self.dscale = 1.0 + float(np.max(np.abs(dg), initial=0.0)) + float(
             np.max(np.abs(self.dbu), initial=0.0)) + float(np.max(np.abs(self.dbl), initial=0.0))
         self.ineq_rows = ~qp.is_eq
+        self.row_l1 = np.concatenate([np.ones(qp.n), abs(qp.G).sum(axis=1).A1])
 
     def ratio_test(self, kkt: ActiveSetFactor, in_active: np.ndarray, Cx: np.ndarray,
-                   Cdx: np.ndarray, mu: np.ndarray, dmu: np.ndarray, t: float, room: float
-                   ) -> tuple[float, int, bool, bool]:
+                   Cdx: np.ndarray, mu: np.ndarray, dmu: np.ndarray, t: float, room: float,
+                   dx_size: float = 0.0) -> tuple[float, int, bool, bool]:
         """First event within ``room``: ``(step, row, joins, upper_side)`` (``row = -1``: none).
 
         One vector of candidate steps per kind of event (a row reaching its upper or
         lower bound, an active inequality's multiplier reaching zero); infinite where
-        the event cannot happen.
+        the event cannot happen. A row's rate below the rounding of ``C dx``
+        (``|c| max|dx|``) is no rate: a row that the active set holds at its bound
+        (dependent on the active rows) has such a rate, and taking it for one made
+        two such rows trade places forever (EPANET ky12, 24 h).
         """
-        tol_rate = 1e-13 * (self.dscale + np.abs(Cdx))
+        tol_rate = 1e-13 * (self.dscale + np.abs(Cdx)) + _RATE_ROUNDING * dx_size * self.row_l1
         inactive = ~in_active
         rate_up = Cdx - self.dbu
         rate_lo = self.dbl - Cdx

@@ -68,16 +68,26 @@ class AgentSettings:
     """
 
     prox_eps: float = 1e-2
-    pd_tol: float = 1e-8
+    pd_tol: float = 1e-10
     verify_tol: float = 1e-9
     ipm_tol: float = 1e-7
     max_borders: int = 24
     max_trace_changes: int = 400
 
 
+def _diagonal_scale(H: sp.spmatrix) -> float:
+    """``max |diag H|`` (1 for an empty or zero diagonal).
+
+    Relative to ``H`` itself, not floored at 1: the water MPC's costs are of order
+    1e-3 (EPANET ky12), and an absolute floor declared such Hessians singular and
+    gave them a proximal weight ten times their largest entry.
+    """
+    top = float(np.max(np.abs(H.diagonal()), initial=0.0)) if H.shape[0] else 0.0
+    return top if top > 0.0 else 1.0
+
+
 def _is_positive_definite(H: sp.spmatrix, pd_tol: float) -> bool:
-    scale = max(1.0, float(np.max(np.abs(H.diagonal())))) if H.shape[0] else 1.0
-    return is_positive_definite(H, pd_tol * scale)
+    return is_positive_definite(H, pd_tol * _diagonal_scale(H))
 
 
 @dataclass
@@ -111,8 +121,7 @@ class LocalAgent:
         self._f = np.asarray(subproblem.f, dtype=float)
         self._M = as_csr(subproblem.M)[self.rows]
         self.regularized = not _is_positive_definite(H, self.settings.pd_tol)
-        diag_scale = max(1.0, float(np.max(np.abs(H.diagonal())))) if n else 1.0
-        self._eps = self.settings.prox_eps * diag_scale if self.regularized else 0.0
+        self._eps = self.settings.prox_eps * _diagonal_scale(H) if self.regularized else 0.0
         self._Hreg = sp.csr_matrix(H + self._eps * sp.identity(n, format="csr"))
         self._qp = LocalQP(self._Hreg, self._M, subproblem.Aeq, subproblem.beq, subproblem.A,
                            subproblem.b, subproblem.lb, subproblem.ub)

@@ -59,6 +59,11 @@ class LocalQP:
         self.n = n
         self.p, self.m = Aeq.shape[0], A.shape[0]
         self.G = sp.vstack([Aeq, A], format="csr") if self.p + self.m else sp.csr_matrix((0, n))
+        # Canonical storage: scipy sorts and merges entries in place on first use of some
+        # operations (abs, for one), and the rounding of every product would then depend
+        # on which ran first.
+        self.G.sum_duplicates()
+        self.G.sort_indices()
         self.GT = self.G.T.tocsr()
         lb = np.asarray(lb, dtype=float)
         ub = np.asarray(ub, dtype=float)

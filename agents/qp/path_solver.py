@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
@@ -299,14 +300,7 @@ class PathSolver:
         tol = self.ipm_tol if tol is None else tol
         try:
             if self._ipm is None:
-                solver = piqp.SparseSolver()
-                st = solver.settings
-                st.verbose = False
-                G = qp.G
-                solver.setup(sp.csc_matrix(qp.H), g, sp.csc_matrix(G[:p]), self.bu[n : n + p],
-                             sp.csc_matrix(G[p:]), np.full(qp.m, -np.inf), self.bu[n + p :],
-                             self.bl[:n], self.bu[:n])
-                self._ipm = solver
+                self._ipm = self._new_ipm(g, scale_cost=False)
             else:
                 vectors = {"c": g, "x_l": self.bl[:n], "x_u": self.bu[:n]}
                 if p:
@@ -314,9 +308,13 @@ class PathSolver:
                 if qp.m:
                     vectors["h_u"] = self.bu[n + p :]
                 self._ipm.update(**vectors)
-            for attr in ("eps_abs", "eps_rel", "eps_duality_gap_abs", "eps_duality_gap_rel"):
-                setattr(self._ipm.settings, attr, tol)
-            status = self._ipm.solve()
+            status = self._ipm_solve(tol)
+            if status == piqp.PIQP_MAX_ITER_REACHED and \
+                    not self._ipm.settings.preconditioner_scale_cost:
+                # Costs far below the bounds' scale (EPANET Net6, 24 h: 250 iterations
+                # without, 17 with) need PIQP's cost scaling; kept from then on.
+                self._ipm = self._new_ipm(g, scale_cost=True)
+                status = self._ipm_solve(tol)
         finally:
             self.stats.interior_point_s += time.process_time() - t0
         if status in (piqp.PIQP_PRIMAL_INFEASIBLE, piqp.PIQP_DUAL_INFEASIBLE):
@@ -345,6 +343,26 @@ class PathSolver:
             return ActiveSetFactor(qp, active, upper[active], self.max_borders)
         except SingularActiveSetError:
             return self._independent(base, cand, upper)
+
+    def _new_ipm(self, g: np.ndarray, scale_cost: bool) -> Any:
+        """A PIQP solver set up for the local QP at linear cost ``g``."""
+        import piqp
+
+        qp, n, p = self.qp, self.qp.n, self.qp.p
+        solver = piqp.SparseSolver()
+        solver.settings.verbose = False
+        solver.settings.preconditioner_scale_cost = scale_cost
+        G = qp.G
+        solver.setup(sp.csc_matrix(qp.H), g, sp.csc_matrix(G[:p]), self.bu[n : n + p],
+                     sp.csc_matrix(G[p:]), np.full(qp.m, -np.inf), self.bu[n + p :],
+                     self.bl[:n], self.bu[:n])
+        return solver
+
+    def _ipm_solve(self, tol: float) -> Any:
+        """Solve with the interior-point solver at tolerance ``tol``; PIQP's status."""
+        for attr in ("eps_abs", "eps_rel", "eps_duality_gap_abs", "eps_duality_gap_rel"):
+            setattr(self._ipm.settings, attr, tol)
+        return self._ipm.solve()
 
     def _independent(self, base: np.ndarray, cand: np.ndarray, upper: np.ndarray
                      ) -> ActiveSetFactor:

@@ -457,10 +457,13 @@ class WarmPIQP:
     ----------
     tol : float
         PIQP tolerance.
+    scale_cost : bool
+        PIQP's cost scaling (``preconditioner_scale_cost``).
     """
 
-    def __init__(self, tol: float = 1e-9) -> None:
+    def __init__(self, tol: float = 1e-9, scale_cost: bool = False) -> None:
         self.tol = tol
+        self.scale_cost = scale_cost
         self._solver = None
 
     def solve(self, problem: CoupledProblem) -> SolveResult:
@@ -476,6 +479,7 @@ class WarmPIQP:
             for attr in ("eps_abs", "eps_rel", "eps_duality_gap_abs", "eps_duality_gap_rel"):
                 setattr(st, attr, self.tol)
             st.verbose = False
+            st.preconditioner_scale_cost = self.scale_cost
             solver.setup(qp.P, qp.q, qp.A_eq, qp.b_eq, qp.G, np.full(n_in, -np.inf), qp.h,
                          qp.lb, qp.ub)
             self._solver = solver

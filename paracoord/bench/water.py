@@ -224,7 +224,8 @@ class _MethodTrace:
     counts: dict[str, list[float]] = field(default_factory=dict)
     agent_stats: dict[str, float] = field(default_factory=dict)
     answer_times: list[float] = field(default_factory=list)
-    cold_time_s: list[float] = field(default_factory=list)
+    #: Other timings of the centralized baseline per step (``cold_time_s``, ...).
+    variant_times: dict[str, list[float]] = field(default_factory=dict)
 
     def count(self, key: str, value: float) -> None:
         self.counts.setdefault(key, []).append(float(value))
@@ -257,9 +258,9 @@ class _MethodTrace:
                 **{k: list(v) for k, v in self.counts.items()},
             },
         }
-        if self.cold_time_s:
-            out["cold_time_s"] = mean(self.cold_time_s)
-            out["per_step"]["cold_time_s"] = list(self.cold_time_s)
+        for key, values in self.variant_times.items():
+            out[key] = mean(values)
+            out["per_step"][key] = list(values)
         for key, values in self.counts.items():
             out[f"mean_{key}"] = mean(values)
         if len(self.iterations) > 1:
@@ -275,8 +276,8 @@ class _MethodTrace:
                 "critical_path_time_s": mean(self.critical_path_time_s[1:]),
                 **{f"mean_{k}": mean(v[1:]) for k, v in self.counts.items()},
             }
-            if self.cold_time_s:
-                out["warm_steps"]["cold_time_s"] = mean(self.cold_time_s[1:])
+            for key, values in self.variant_times.items():
+                out["warm_steps"][key] = mean(values[1:])
         if any(self.messages):
             # Why a step did not end optimal, one line per step ("" for optimal steps).
             out["per_step"]["messages"] = list(self.messages)
@@ -366,6 +367,7 @@ class _StepRunner:
         self.transports: dict[str, TimedTransport] = {}
         self.pools: dict[str, ProcessPoolTransport] = {}
         self.warm_piqp = WarmPIQP()
+        self.warm_piqp_scaled = WarmPIQP(scale_cost=True)
         self.step = 0
 
     def close(self) -> None:
@@ -404,7 +406,10 @@ class _StepRunner:
         tr.iterations.append(int(timed.iterations))
         tr.effective_iterations.append(float(timed.iterations))
         tr.time_s.append(float(timed.solve_time_s))
-        tr.cold_time_s.append(float(cold.solve_time_s))
+        scaled = self.warm_piqp_scaled.solve(problem)
+        tr.variant_times.setdefault("cold_time_s", []).append(float(cold.solve_time_s))
+        tr.variant_times.setdefault("scaled_cost_time_s", []).append(
+            float(scaled.solve_time_s) if scaled.status == "optimal" else float("nan"))
         tr.parallel_time_s.append(float(timed.solve_time_s))
         tr.critical_path_time_s.append(float(timed.solve_time_s))
         timed_flows = _flows_or_nan(layout, timed)
@@ -589,7 +594,9 @@ def run_water_bench(cfg: WaterBenchConfig) -> tuple[dict[str, Any], dict[str, An
             "centralized": (
                 "PIQP at its default tolerance (1e-9), the timed baseline: set up once, then "
                 "every step an update of its vectors and a solve (time_s); cold_time_s: set "
-                "up and solved every step"),
+                "up and solved every step; scaled_cost_time_s: warm as time_s, with PIQP's "
+                "cost scaling (preconditioner_scale_cost), faster on some networks (EPANET "
+                "ky12), slower on others (Net6)"),
             "distributed": (
                 "agents kept across steps: every step an in-place update of their vectors "
                 "(update time included in time_s), then the solve"),
