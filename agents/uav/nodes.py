@@ -192,26 +192,40 @@ class _PlannerBase(Node):
         return self.sc.vehicle_radius + self.sc.neighbour_speed * max(0.0, age - T_S)
 
 
-class HybridPlanner(_PlannerBase):
+class _VehiclePlanner(_PlannerBase):
+    """A planner of one vehicle, publishing its set-point."""
+
+    def __init__(self, sc: Scenario, vehicle: str, prefix: str,
+                 timebase: Timebase | None) -> None:
+        self.vehicle = sc.vehicle(vehicle)
+        super().__init__(sc, f"{prefix}-{vehicle}",
+                         {"setpoint": Topic(topic("setpoint", vehicle), Vector, SETPOINT)},
+                         timebase)
+
+    def flying_state(self, t: float, inputs: Inputs) -> np.ndarray | None:
+        """The vehicle's newest state once it has taken off (``None`` before, or with none)."""
+        s = _vec(inputs, f"state.{self.vehicle.name}")
+        if self.scenario_time(t) < self.vehicle.takeoff - 1e-9:
+            return None
+        return s
+
+
+class HybridPlanner(_VehiclePlanner):
     """Decentralized hybrid MPC of one vehicle: obstacles and neighbours, leader-follower."""
 
     def __init__(self, sc: Scenario, vehicle: str, timebase: Timebase | None = None,
                  params: hybrid.HybridParams | None = None) -> None:
-        self.vehicle = sc.vehicle(vehicle)
         self.params = params or sc.hybrid
         self._r: np.ndarray | None = None
         self._plan: np.ndarray | None = None
         #: Neighbour -> safety radius used at the last release.
         self.margins: dict[str, float] = {}
-        super().__init__(sc, f"plan-{vehicle}",
-                         {"setpoint": Topic(topic("setpoint", vehicle), Vector, SETPOINT)},
-                         timebase)
+        super().__init__(sc, vehicle, "plan", timebase)
 
     def step(self, t: float, inputs: Inputs) -> Mapping[str, Payload]:
-        ts = self.scenario_time(t)
         me = self.vehicle
-        s = _vec(inputs, f"state.{me.name}")
-        if ts < me.takeoff - 1e-9 or s is None:
+        s = self.flying_state(t, inputs)
+        if s is None:
             return {}
         p0 = s[3:6]
         if self._r is None:
@@ -244,7 +258,7 @@ class HybridPlanner(_PlannerBase):
         t0 = time.perf_counter()
         sol = hybrid.solve(prob, self.params)
         self.times.append(time.perf_counter() - t0)
-        self.stats.append({"t": ts, "status": sol.status, "n_bin": sol.n_bin,
+        self.stats.append({"t": self.scenario_time(t), "status": sol.status, "n_bin": sol.n_bin,
                            "nodes": sol.nodes})
         self._plan = sol.dR
         self._r = sol.r[0].copy()
@@ -313,20 +327,16 @@ class CentralPlanner(_PlannerBase):
         return out
 
 
-class PotentialPlanner(_PlannerBase):
+class PotentialPlanner(_VehiclePlanner):
     """Potential-field planner (59)-(65) of one vehicle, at the planning period ``T_hyb``."""
 
     def __init__(self, sc: Scenario, vehicle: str, timebase: Timebase | None = None) -> None:
-        self.vehicle = sc.vehicle(vehicle)
-        super().__init__(sc, f"pf-{vehicle}",
-                         {"setpoint": Topic(topic("setpoint", vehicle), Vector, SETPOINT)},
-                         timebase)
+        super().__init__(sc, vehicle, "pf", timebase)
 
     def step(self, t: float, inputs: Inputs) -> Mapping[str, Payload]:
-        ts = self.scenario_time(t)
         me = self.vehicle
-        s = _vec(inputs, f"state.{me.name}")
-        if ts < me.takeoff - 1e-9 or s is None:
+        s = self.flying_state(t, inputs)
+        if s is None:
             return {}
         if me.leader is None:
             target = me.target
