@@ -295,7 +295,6 @@ class _RayData:
         self.dscale = 1.0 + float(np.max(np.abs(dg), initial=0.0)) + float(
             np.max(np.abs(self.dbu), initial=0.0)) + float(np.max(np.abs(self.dbl), initial=0.0))
         self.ineq_rows = ~qp.is_eq
-        self.row_l1 = np.concatenate([np.ones(qp.n), abs(qp.G).sum(axis=1).A1])
 
     def ratio_test(self, kkt: ActiveSetFactor, in_active: np.ndarray, Cx: np.ndarray,
                    Cdx: np.ndarray, mu: np.ndarray, dmu: np.ndarray, t: float, room: float,
@@ -309,7 +308,7 @@ class _RayData:
         (dependent on the active rows) has such a rate, and taking it for one made
         two such rows trade places forever (EPANET ky12, 24 h).
         """
-        tol_rate = 1e-13 * (self.dscale + np.abs(Cdx)) + _RATE_ROUNDING * dx_size * self.row_l1
+        tol_rate = 1e-13 * (self.dscale + np.abs(Cdx)) + _RATE_ROUNDING * dx_size * self.qp.row_l1
         inactive = ~in_active
         rate_up = Cdx - self.dbu
         rate_lo = self.dbl - Cdx

@@ -80,7 +80,7 @@ def _diagonal_scale(H: sp.spmatrix) -> float:
 
     Relative to ``H`` itself, not floored at 1: the water MPC's costs are of order
     1e-3 (EPANET ky12), and an absolute floor declared such Hessians singular and
-    gave them a proximal weight ten times their largest entry.
+    gave them a proximal weight of 0.01, above most of their entries.
     """
     top = float(np.max(np.abs(H.diagonal()), initial=0.0)) if H.shape[0] else 0.0
     return top if top > 0.0 else 1.0

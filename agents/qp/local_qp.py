@@ -65,6 +65,8 @@ class LocalQP:
         self.G.sum_duplicates()
         self.G.sort_indices()
         self.GT = self.G.T.tocsr()
+        #: ``|c|_1`` of every stacked row (the scale of the rounding of ``c' x``).
+        self.row_l1 = np.concatenate([np.ones(n), abs(self.G).sum(axis=1).A1])
         lb = np.asarray(lb, dtype=float)
         ub = np.asarray(ub, dtype=float)
         beq = np.asarray(beq, dtype=float)
