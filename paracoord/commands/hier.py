@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from paracoord.cli_args import EXIT_OK, guarded, print_usage, report_error
+from paracoord.cli_args import EXIT_OK, guarded, print_usage
 
 __all__ = ["main", "register"]
 
@@ -520,7 +520,7 @@ def register(subparsers: Any) -> None:
                    help="section 2: also the worst output excess during the N steps after an "
                         "allowed step (LPs), which (16) does not bound")
     _add_common(t)
-    t.set_defaults(func=_guard(_table))
+    t.set_defaults(func=guarded(_table, "paracoord hier"))
     s = sub.add_parser("simulate", help="closed-loop scenario of section 2.6.2 or 3.6.3")
     s.add_argument("--controller", required=True,
                    help="himpc, himpc-dc, hiqp, hinone, dhimpc, or several separated by commas")
@@ -540,7 +540,7 @@ def register(subparsers: Any) -> None:
     s.add_argument("--kill", metavar="NAME@SECONDS",
                    help="--bus: SIGKILL upper node NAME at that scenario time")
     _add_common(s)
-    s.set_defaults(func=_guard(_simulate))
+    s.set_defaults(func=guarded(_simulate, "paracoord hier"))
     f = sub.add_parser("formulations",
                        help="tell-tales of each reading of the report's open modelling choices")
     f.add_argument("--only", metavar="KEY,...",
@@ -550,24 +550,12 @@ def register(subparsers: Any) -> None:
     f.add_argument("--table2", action="store_true",
                    help="also count the Table 2 cells each reading reproduces (40 MILPs each)")
     f.add_argument("--json", action="store_true", help="print one JSON object")
-    f.set_defaults(func=_guard(_formulations))
-    hier.set_defaults(func=lambda args: _usage(hier))
-
-
-def _usage(parser: argparse.ArgumentParser) -> int:
-    return print_usage(parser)
-
-
-def _guard(fn: Any) -> Any:
-    return guarded(fn, "paracoord hier")
+    f.set_defaults(func=guarded(_formulations, "paracoord hier"))
+    hier.set_defaults(func=lambda args: print_usage(hier))
 
 
 def _run(args: argparse.Namespace) -> int:
     return int(args.func(args))
-
-
-def _error(args: argparse.Namespace, message: str, code: int) -> int:
-    return report_error(args, message, code, "paracoord hier")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,7 +22,6 @@ from paracoord.cli_args import (
     EXIT_OK,
     guarded,
     print_usage,
-    report_error,
 )
 
 __all__ = ["register", "run_report"]
@@ -172,17 +171,5 @@ def register(subparsers: Any) -> None:
     s.add_argument("--progress", action="store_true",
                    help="progress bar on stderr even when it is not a terminal")
     s.add_argument("--json", action="store_true", help="print one JSON object")
-    s.set_defaults(func=_guard(_simulate))
-    uav.set_defaults(func=lambda args: _usage(uav))
-
-
-def _usage(parser: argparse.ArgumentParser) -> int:
-    return print_usage(parser)
-
-
-def _guard(fn: Any) -> Any:
-    return guarded(fn, "paracoord uav")
-
-
-def _error(args: argparse.Namespace, message: str, code: int) -> int:
-    return report_error(args, message, code, "paracoord uav")
+    s.set_defaults(func=guarded(_simulate, "paracoord uav"))
+    uav.set_defaults(func=lambda args: print_usage(uav))
