@@ -130,3 +130,39 @@ def test_shorter_binary_horizon_constrains_only_the_first_positions():
     tet = prob.obstacles[0][1]
     assert all(not tet.contains(x, tol=1e-6) for x in P[:4])
     assert short.cost <= full.cost + 1e-9  # a relaxation of the full problem
+
+
+def _crossing_team(seed: int, coupled: bool) -> hybrid.HybridProblem:
+    """Vehicles 1 and 2 swap places (their straight plans meet), vehicle 0 flies alone."""
+    rng = np.random.default_rng(seed)
+    p0 = np.array([[0.0, 8.0, 0.0], [0.0, 0.0, 0.0], [4.0, 0.0, 0.0]])
+    p0[1:] += rng.uniform(-0.3, 0.3, size=(2, 3))
+    tracking = [hybrid.Tracking(((0, 1.0),), np.array([3.0, 9.0, 1.0])),
+                hybrid.Tracking(((1, 1.0),), p0[2].copy()),
+                hybrid.Tracking(((2, 1.0),), p0[1].copy())]
+    if coupled:  # vehicle 2 also keeps an offset from vehicle 0's predicted position
+        tracking.append(hybrid.Tracking(((2, 1.0), (0, -1.0)), np.array([4.0, -8.0, 0.0])))
+    pair = vehicle_tetra(np.zeros(3), 1.0)
+    tet = obstacle([1.5, 3.0, -1.0], 1.0)
+    return hybrid.HybridProblem(
+        p0=p0, r_prev=p0.copy(), tracking=tracking,
+        obstacles=[(v, tet, None) for v in range(3)],
+        pairs=[(0, 1, pair), (0, 2, pair), (1, 2, pair)])
+
+
+@pytest.mark.parametrize("coupled", [False, True])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_lazy_vehicle_pairs_give_the_optimum_of_the_full_miqp(seed, coupled):
+    """Pairs added where the plan violates them, vehicles solved apart where nothing links
+    them: the same optimal cost as one MIQP with every pair (branch and bound exact)."""
+    prob = _crossing_team(seed, coupled)
+    p = hybrid.HybridParams(N=5, delta=0.6, q_y=1.0, rel_subopt=0.0, incumbent=False)
+    full = hybrid.solve(prob, p)
+    lazy = hybrid.solve(prob, hybrid.HybridParams(**{**p.__dict__, "lazy_pairs": True}))
+    assert full.status == lazy.status == "optimal"
+    # The relaxation without pairs is violated here: the lazy solve needed a second round.
+    assert lazy.solves > (2 if coupled else 3) and lazy.pairs_added > 0
+    assert lazy.cost == pytest.approx(full.cost, rel=1e-7, abs=1e-7)
+    P = hybrid.positions(prob, p, lazy.dR)
+    for a, b, t in prob.pairs:
+        assert all(not t.contains(P[a, j] - P[b, j], tol=1e-6) for j in range(p.N))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -9,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from agents.uav.nodes import HybridPlanner, make_nodes, simulate, topic
+from agents.uav.nodes import CentralPlanner, HybridPlanner, make_nodes, simulate, topic
 from agents.uav.potential import PotentialParams, reference
 from agents.uav.scenario import indices, load, safety_report
 from plants.quadcopter import T_S
@@ -66,12 +67,13 @@ def test_single_vehicle_avoids_the_three_obstacles():
     assert any(sc.obstacles[0].tetra.contains(x) for x in line)
 
 
-def _inputs(formation, t, ages):
+def _inputs(formation, t, ages, velocities=None):
     samples, stale = {}, {}
     pos = {"leader": [10.0, 10.0, 6.0], "f1": [4.0, 9.0, 6.0], "f2": [9.0, 4.0, 6.0]}
     for v in formation.names:
         s = np.zeros(12)
         s[3:6] = pos[v]
+        s[9:12] = (velocities or {}).get(v, 0.0)
         samples[f"state.{v}"] = Sample(topic=topic("state", v), source="sim", seq=0,
                                        t=t - ages.get(v, 0.0), period_s=T_S,
                                        value=Vector(values=s))
@@ -91,6 +93,26 @@ def test_stale_neighbour_gets_a_growing_margin(formation):
     assert margins[0] < margins[1] < margins[2]
     assert margins[2] == pytest.approx(formation.vehicle_radius
                                        + formation.neighbour_speed * (3.0 - T_S))
+
+
+def test_centralized_with_the_decentralized_references_plans_what_each_vehicle_plans(formation):
+    """(58) with each follower's reference y_Ht = the leader's measured position minus the
+    offset: with the vehicles apart the team's MIQP (pairs lazy) splits into the vehicles'
+    own MIQPs, so each set-point is the decentralized planner's (both solved exactly)."""
+    exact = dataclasses.replace(formation.hybrid, rel_subopt=0.0, time_limit=0.0)
+    sc = dataclasses.replace(formation, hybrid=exact, central_formation="reference",
+                             central=dataclasses.replace(exact, lazy_pairs=True))
+    t = 10.0 + 0.25 * T_S
+    moving = {"leader": [0.2, 0.15, 0.0]}  # the followers extrapolate the leader's velocity
+    team = CentralPlanner(sc).step(t, _inputs(sc, t, {}, moving))
+    for v in sc.names:
+        own = HybridPlanner(sc, v).step(t, _inputs(sc, t, {}, moving))
+        np.testing.assert_allclose(team[f"setpoint.{v}"].values, own["setpoint"].values,
+                                   atol=1e-6)
+    # The other reading of (58) (formation error on predicted positions) plans otherwise.
+    coupled = dataclasses.replace(sc, central_formation="predicted")
+    other = CentralPlanner(coupled).step(t, _inputs(sc, t, {}, moving))
+    assert not np.allclose(other["setpoint.f1"].values, team["setpoint.f1"].values, atol=1e-3)
 
 
 def test_dead_planner_leaves_its_vehicle_hovering_at_the_last_setpoint(formation):

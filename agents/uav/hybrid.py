@@ -87,6 +87,11 @@ class HybridParams:
     time_limit : float
         daqp's time limit (s, 0: none); on expiry the best plan found so far is
         used if it is feasible (status ``"time_limit"``).
+    lazy_pairs : bool
+        Vehicle pairs as lazy constraints: solve without them, add the (pair, step)
+        constraints the plan violates, solve again until it violates none; vehicles
+        that no tracking term and no added pair links are solved as separate MIQPs.
+        Exact (the optimum of a relaxation that is feasible is optimal).
     """
 
     alpha: float = 0.6
@@ -104,6 +109,7 @@ class HybridParams:
     rel_subopt: float = 0.01
     time_limit: float = 0.0
     N_bin: int = 0
+    lazy_pairs: bool = False
 
 
 @dataclass(frozen=True)
@@ -142,6 +148,9 @@ class HybridProblem:
         tetrahedron (around the origin).
     previous : ndarray, optional
         The previous plan ``dR`` (shape ``(V, N, 3)``), for the incumbent.
+    pair_steps : set of (int, int), optional
+        Only these (index into ``pairs``, predicted step) constraints are imposed
+        (None: every one); set by the lazy-pair solve.
     """
 
     p0: np.ndarray
@@ -150,6 +159,7 @@ class HybridProblem:
     obstacles: list[tuple[int, Tetra, Tetra | None]] = field(default_factory=list)
     pairs: list[tuple[int, int, Tetra]] = field(default_factory=list)
     previous: np.ndarray | None = None
+    pair_steps: set[tuple[int, int]] | None = None
 
 
 @dataclass
@@ -202,6 +212,10 @@ class HybridSolution:
         Branch-and-bound nodes.
     time_s : float
         Wall time of build and solve.
+    solves : int
+        MIQPs solved (more than one with ``lazy_pairs``).
+    pairs_added : int
+        (pair, step) constraints that the lazy-pair solve had to add.
     """
 
     dR: np.ndarray
@@ -211,6 +225,8 @@ class HybridSolution:
     n_bin: int
     nodes: int
     time_s: float
+    solves: int = 1
+    pairs_added: int = 0
 
 
 def _model(p: HybridParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -336,7 +352,9 @@ def build(prob: HybridProblem, p: HybridParams) -> MIQP:
             add("hard", hard, [(v, 1.0)], lo, hi, j, {})
             if soft is not None:
                 add("soft", soft, [(v, 1.0)], lo, hi, j, {})
-        for a_, b_, t in prob.pairs:
+        for k, (a_, b_, t) in enumerate(prob.pairs):
+            if prob.pair_steps is not None and (k, j) not in prob.pair_steps:
+                continue
             lo = boxes[a_][0][j] - boxes[b_][1][j]
             hi = boxes[a_][1][j] - boxes[b_][0][j]
             add("hard", t, [(a_, 1.0), (b_, -1.0)], lo, hi, j, {})
@@ -418,8 +436,96 @@ def solve(prob: HybridProblem, p: HybridParams) -> HybridSolution:
 
     If daqp finds no plan (infeasible: a vehicle pushed inside a set by model
     mismatch) the shifted previous plan is used if it is feasible, otherwise the
-    references are held (``dR = 0``) and ``status`` is ``"hold"``.
+    references are held (``dR = 0``) and ``status`` is ``"hold"``. With
+    ``p.lazy_pairs`` the vehicle pairs are added only where a plan violates them
+    (see :class:`HybridParams`).
     """
+    if p.lazy_pairs and prob.pairs and prob.pair_steps is None:
+        return _solve_lazy_pairs(prob, p)
+    return _solve_once(prob, p)
+
+
+_STATUS_RANK = {"optimal": 0, "time_limit": 1, "incumbent": 2, "hold": 3}
+
+
+def _pair_violations(prob: HybridProblem, p: HybridParams, dR: np.ndarray
+                     ) -> set[tuple[int, int]]:
+    """(pair, step) whose relative position of the plan lies inside the pair's set."""
+    P = positions(prob, p, dR)
+    out = set()
+    for k, (a, b, t) in enumerate(prob.pairs):
+        for j in range(min(p.N, p.N_bin or p.N)):
+            if np.max(t.A @ (P[a, j] - P[b, j]) - t.b) < -1e-6:
+                out.add((k, j))
+    return out
+
+
+def _components(prob: HybridProblem, pair_steps: set[tuple[int, int]]) -> list[list[int]]:
+    """Vehicles linked by a tracking term or an imposed pair, as sorted groups."""
+    V = prob.p0.shape[0]
+    root = list(range(V))
+
+    def find(v: int) -> int:
+        while root[v] != v:
+            root[v] = root[root[v]]
+            v = root[v]
+        return v
+
+    links = [[v for v, _ in term.coefs] for term in prob.tracking]
+    links += [[prob.pairs[k][0], prob.pairs[k][1]] for k, _ in pair_steps]
+    for group in links:
+        for v in group[1:]:
+            root[find(v)] = find(group[0])
+    comps: dict[int, list[int]] = {}
+    for v in range(V):
+        comps.setdefault(find(v), []).append(v)
+    return list(comps.values())
+
+
+def _restrict(prob: HybridProblem, vehicles: list[int], pair_steps: set[tuple[int, int]]
+              ) -> HybridProblem:
+    """The sub-problem of ``vehicles`` (re-indexed) with the imposed pairs among them."""
+    new = {v: i for i, v in enumerate(vehicles)}
+    pairs, steps = [], set()
+    for k, (a, b, t) in enumerate(prob.pairs):
+        if a in new and b in new:
+            steps |= {(len(pairs), j) for kk, j in pair_steps if kk == k}
+            pairs.append((new[a], new[b], t))
+    return HybridProblem(
+        p0=prob.p0[vehicles], r_prev=prob.r_prev[vehicles],
+        tracking=[Tracking(tuple((new[v], c) for v, c in term.coefs), term.target)
+                  for term in prob.tracking if term.coefs[0][0] in new],
+        obstacles=[(new[v], h, s) for v, h, s in prob.obstacles if v in new],
+        pairs=pairs, pair_steps=steps,
+        previous=None if prob.previous is None else prob.previous[vehicles])
+
+
+def _solve_lazy_pairs(prob: HybridProblem, p: HybridParams) -> HybridSolution:
+    t0 = time.perf_counter()
+    V = prob.p0.shape[0]
+    imposed: set[tuple[int, int]] = set()
+    solves = nodes = n_bin = 0
+    while True:
+        dR = np.zeros((V, p.N, 3))
+        cost, status, n_bin = 0.0, "optimal", 0
+        for comp in _components(prob, imposed):
+            sol = _solve_once(_restrict(prob, comp, imposed), p)
+            dR[comp] = sol.dR
+            cost += sol.cost
+            n_bin += sol.n_bin
+            nodes += sol.nodes
+            solves += 1
+            status = max(status, sol.status, key=_STATUS_RANK.__getitem__)
+        missing = _pair_violations(prob, p, dR) - imposed
+        if not missing or status == "hold":
+            break
+        imposed |= missing
+    return HybridSolution(dR=dR, r=prob.r_prev + dR[:, 0], cost=cost, status=status,
+                          n_bin=n_bin, nodes=nodes, time_s=time.perf_counter() - t0,
+                          solves=solves, pairs_added=len(imposed))
+
+
+def _solve_once(prob: HybridProblem, p: HybridParams) -> HybridSolution:
     t0 = time.perf_counter()
     V, N = prob.p0.shape[0], p.N
     q = build(prob, p)

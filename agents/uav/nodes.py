@@ -41,7 +41,7 @@ from agents.uav import hybrid
 from agents.uav.geometry import vehicle_tetra
 from agents.uav.linear_mpc import LinearMPC, LinearMPCTuning
 from agents.uav.potential import reference
-from agents.uav.scenario import Scenario, load
+from agents.uav.scenario import Scenario, Vehicle, load
 from plants.quadcopter import T_S, simulate_interval
 from protocol.qos import SETPOINT, STATE
 from protocol.samples import Payload, Vector, decode_sample
@@ -210,6 +210,20 @@ class _VehiclePlanner(_PlannerBase):
         return s
 
 
+def follower_reference(sc: Scenario, follower: Vehicle, leader_state: np.ndarray, N: int
+                       ) -> np.ndarray:
+    """The position a follower tracks: the leader's measured one minus the offset.
+
+    With ``follower_prediction == "constant_velocity"`` the leader's measured
+    velocity is extrapolated over the ``N`` predicted steps (the report's remark
+    after (53)); shape ``(N, 3)``, else ``(3,)``.
+    """
+    if sc.follower_prediction == "constant_velocity":
+        steps = np.arange(1, N + 1)[:, None] * sc.T_hyb
+        return leader_state[3:6] + steps * leader_state[9:12] - follower.offset
+    return leader_state[3:6] - follower.offset
+
+
 class HybridPlanner(_VehiclePlanner):
     """Decentralized hybrid MPC of one vehicle: obstacles and neighbours, leader-follower."""
 
@@ -234,14 +248,7 @@ class HybridPlanner(_VehiclePlanner):
             target = me.target
         else:
             sl = _vec(inputs, f"state.{me.leader}")
-            if sl is None:
-                target = p0
-            elif self.sc.follower_prediction == "constant_velocity":
-                # The leader's measured velocity extrapolated over the horizon (cf. (53)).
-                steps = np.arange(1, self.params.N + 1)[:, None] * self.sc.T_hyb
-                target = sl[3:6] + steps * sl[9:12] - me.offset
-            else:
-                target = sl[3:6] - me.offset
+            target = p0 if sl is None else follower_reference(self.sc, me, sl, self.params.N)
         obstacles = [(0, o.planned, o.safety) for o in self.sc.obstacles]
         self.margins = {}
         for v in self.sc.names:
@@ -279,11 +286,8 @@ class CentralPlanner(_PlannerBase):
 
     def step(self, t: float, inputs: Inputs) -> Mapping[str, Payload]:
         ts = self.scenario_time(t)
-        pos = {}
-        for v in self.sc.names:
-            sv = _vec(inputs, f"state.{v}")
-            if sv is not None:
-                pos[v] = sv[3:6]
+        states = {v: sv for v in self.sc.names if (sv := _vec(inputs, f"state.{v}")) is not None}
+        pos = {v: sv[3:6] for v, sv in states.items()}
         flying = tuple(v.name for v in self.sc.vehicles
                        if ts >= v.takeoff - 1e-9 and v.name in pos)
         if not flying:
@@ -296,6 +300,11 @@ class CentralPlanner(_PlannerBase):
             veh = self.sc.vehicle(v)
             if veh.leader is None:
                 tracking.append(hybrid.Tracking(((idx[v], 1.0),), veh.target))
+            elif self.sc.central_formation == "reference" and veh.leader in states:
+                # (58) with the decentralized planners' reference y_Ht for each follower.
+                tracking.append(hybrid.Tracking(
+                    ((idx[v], 1.0),),
+                    follower_reference(self.sc, veh, states[veh.leader], self.params.N)))
             elif veh.leader in idx:
                 tracking.append(hybrid.Tracking(((idx[v], 1.0), (idx[veh.leader], -1.0)),
                                                 -veh.offset))
@@ -318,7 +327,7 @@ class CentralPlanner(_PlannerBase):
         sol = hybrid.solve(prob, self.params)
         self.times.append(time.perf_counter() - t0)
         self.stats.append({"t": ts, "status": sol.status, "n_bin": sol.n_bin,
-                           "nodes": sol.nodes})
+                           "nodes": sol.nodes, "pairs_added": sol.pairs_added})
         self._plan = (flying, sol.dR)
         out = {}
         for v in flying:

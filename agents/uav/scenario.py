@@ -29,7 +29,7 @@ from plants.quadcopter import T_S
 
 __all__ = ["SCENARIOS", "Obstacle", "Scenario", "Vehicle", "indices", "load", "safety_report"]
 
-SCENARIOS = ("single", "formation", "formation_nbin6")
+SCENARIOS = ("single", "formation", "formation_nbin6", "formation_predicted")
 
 
 @dataclass(frozen=True)
@@ -85,6 +85,7 @@ class Scenario:
     potential: PotentialParams = field(default_factory=PotentialParams)
     z_max_potential: float = np.inf
     follower_prediction: str = "hold"
+    central_formation: str = "predicted"
     description: str = ""
 
     @property
@@ -153,6 +154,7 @@ def load(name_or_path: str) -> Scenario:
                       indices_from=float(d.get("indices_from", 25.0)),
                       potential=PotentialParams(**pot), z_max_potential=z_max,
                       follower_prediction=str(d.get("follower_prediction", "hold")),
+                      central_formation=str(d.get("central_formation", "predicted")),
                       description=str(d.get("description", "")))
     except (KeyError, TypeError, json.JSONDecodeError) as exc:
         raise ValueError(f"scenario {name_or_path!r}: malformed ({type(exc).__name__}: {exc})"
@@ -164,6 +166,9 @@ def load(name_or_path: str) -> Scenario:
     if sc.follower_prediction not in ("hold", "constant_velocity"):
         raise ValueError(f"scenario {name_or_path!r}: follower_prediction must be 'hold' or "
                          "'constant_velocity'")
+    if sc.central_formation not in ("predicted", "reference"):
+        raise ValueError(f"scenario {name_or_path!r}: central_formation must be 'predicted' or "
+                         "'reference'")
     if abs(sc.steps_per_plan * T_S - sc.T_hyb) > 1e-9:
         raise ValueError(f"scenario {name_or_path!r}: T_hyb must be a multiple of T_s = 1/14 s")
     return sc

@@ -8,7 +8,8 @@ call only). Speed vs real time: simulated seconds per wall second of the whole
 lock-step run (simulator, three linear MPCs, planners, in-process bus with every
 sample encoded and decoded). Levers: the leader's planning problem alone on the
 abstract model (49) along the formation's obstacle course, with each lever of
-DESIGN.md switched off in turn.
+DESIGN.md switched off in turn; the centralized planner is also run with every
+vehicle pair in one MIQP (its lazy-pair lever off).
 """
 
 from __future__ import annotations
@@ -91,13 +92,18 @@ def _cmd(args: argparse.Namespace) -> int:
     out["linear_mpc_alone_ms"] = {"mean": 1e3 * float(np.mean(ts)),
                                   "max": 1e3 * float(np.max(ts)), "steps": len(ts)}
     runs = {}
-    for planner in args.planners.split(","):
-        print(f"bench uav: {planner}, {args.duration:g} s simulated ...", file=sys.stderr,
+    planners = [(p, p, sc) for p in args.planners.split(",")]
+    if "centralized" in args.planners.split(",") and not args.no_levers:
+        # The lazy-pair lever, measured in the same run: every pair in one team MIQP.
+        planners.append(("centralized_all_pairs", "centralized",
+                         replace(sc, central=replace(sc.central, lazy_pairs=False))))
+    for name, planner, scenario in planners:
+        print(f"bench uav: {name}, {args.duration:g} s simulated ...", file=sys.stderr,
               flush=True)
-        res = simulate(sc, planner, args.duration)
+        res = simulate(scenario, planner, args.duration)
         lin = [x for v in res.linear_times.values() for x in v]
         hyb = [x for v in res.planner_times.values() for x in v]
-        runs[planner] = {
+        runs[name] = {
             "linear_mean_ms": 1e3 * float(np.mean(lin)), "linear_max_ms": 1e3 * float(np.max(lin)),
             "planner_mean_ms": 1e3 * float(np.mean(hyb)) if hyb else None,
             "planner_max_ms": 1e3 * float(np.max(hyb)) if hyb else None,

@@ -64,6 +64,8 @@ def run_report(res: Any) -> dict[str, Any]:
                                 for k in ("optimal", "time_limit", "incumbent", "hold")}
         out["binaries_max"] = max(s["n_bin"] for s in st)
         out["bnb_nodes_max"] = max(s["nodes"] for s in st)
+        # More MIQPs than components: a relaxed plan violated a vehicle pair (lazy pairs).
+        out["steps_with_pairs_added"] = sum(1 for s in st if s.get("pairs_added", 0) > 0)
     return out
 
 
@@ -152,7 +154,8 @@ def register(subparsers: Any) -> None:
     sub = uav.add_subparsers(dest="uav_command", metavar="COMMAND")
     s = sub.add_parser("simulate", help="closed-loop scenario of report 4.4 or 4.6")
     s.add_argument("--scenario", default="formation",
-                   help="single, formation, formation_nbin6 (shorter binary horizon), or a "
+                   help="single, formation, formation_nbin6 (shorter binary horizon), "
+                   "formation_predicted (centralized on predicted formation errors), or a "
                    "scenario JSON file (default formation)")
     s.add_argument("--planner", default="decentralized",
                    help="decentralized, centralized or potential (default decentralized)")
