@@ -275,7 +275,11 @@ def newton_direction(
         The direction ``d``.
     """
     diag = neg_hessian.diagonal() if sp.issparse(neg_hessian) else np.diag(neg_hessian)
-    top = max(1.0, float(np.max(diag, initial=0.0)))
+    # Relative to the largest curvature, whatever its units (an absolute floor of 1 made
+    # the steps of problems whose dual curvatures are all below 1 depend on the costs' scale).
+    top = float(np.max(diag, initial=0.0))
+    if not top > 0.0:
+        top = 1.0
     delta = reg * np.maximum(diag, 0.0)
     no_curvature = diag <= 1e-12 * top
     delta[no_curvature] = (flat if flat > 0.0 else reg) * top

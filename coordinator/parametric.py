@@ -262,7 +262,8 @@ class ParametricCoordinator:
                                  (s.flat_damping or reg) / self._shrink)
             if not float(grad @ d) > 0.0:
                 diag = neg_hess.diagonal() if hasattr(neg_hess, "diagonal") else np.diag(neg_hess)
-                d = grad / max(1.0, float(np.max(diag, initial=0.0)))
+                top = float(np.max(diag, initial=0.0))
+                d = grad / (top if top > 0.0 else 1.0)
             d_norm = float(np.max(np.abs(d), initial=0.0))
             reach = s.max_trial_ratio * (1.0 + float(np.max(np.abs(lam), initial=0.0))
                                          + self._last_step)

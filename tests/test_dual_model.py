@@ -9,7 +9,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from agents.qp.local_agent import LocalAgent
-from coordinator.dual_model import SPARSE_THRESHOLD, DualModel
+from coordinator.dual_model import SPARSE_THRESHOLD, DualModel, newton_direction
 from plants.random_qp import random_problem
 
 pytestmark = pytest.mark.timeout(300)
@@ -95,3 +95,19 @@ def test_sparse_hessian_equals_the_dense_sum():
         expected[np.ix_(r, r)] -= blocks[name]
     np.testing.assert_allclose(dense.negative_hessian(), expected, atol=1e-9)
     np.testing.assert_allclose(sparse.negative_hessian().toarray(), expected, atol=1e-9)
+
+
+@pytest.mark.parametrize("scale", [1e-6, 1e-2, 1e3])
+@pytest.mark.parametrize("flat", [0.0, 1e-3])
+def test_newton_direction_does_not_depend_on_the_units_of_the_curvature(scale, flat):
+    """Costs c times larger make the dual's curvature c times smaller and its multipliers c
+    times larger: the direction must scale by 1/c exactly, also along rows without
+    curvature (an absolute floor on the largest curvature broke this below 1)."""
+    rng = np.random.default_rng(3)
+    B = rng.normal(size=(6, 4))
+    neg_q = B @ B.T
+    neg_q[:, 4:] = neg_q[4:, :] = 0.0  # rows 4 and 5 without curvature
+    grad = rng.normal(size=6)
+    base = newton_direction(neg_q, grad, 1e-6, flat)
+    scaled = newton_direction(scale * neg_q, grad, 1e-6, flat)
+    np.testing.assert_allclose(scaled, base / scale, rtol=1e-9)
