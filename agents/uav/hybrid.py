@@ -517,7 +517,7 @@ def _solve_lazy_pairs(prob: HybridProblem, p: HybridParams) -> HybridSolution:
             solves += 1
             status = max(status, sol.status, key=_STATUS_RANK.__getitem__)
         missing = _pair_violations(prob, p, dR) - imposed
-        if not missing or status == "hold":
+        if not missing:
             break
         imposed |= missing
     return HybridSolution(dR=dR, r=prob.r_prev + dR[:, 0], cost=cost, status=status,

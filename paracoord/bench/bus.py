@@ -98,6 +98,7 @@ def serve_echo(endpoint: str, deployment: str, t: int, r: int, parent_pid: int |
     from protocol import keys
     from protocol.bus.zenoh_bus import ZenohBus, ZenohOptions
     from protocol.messages import SolveRequest, TraceReply, decode_message, encode_message
+    from protocol.qos import SOLVE
     from runtime.process import ProcessRuntime
 
     runtime = ProcessRuntime(parent_pid).install()
@@ -108,7 +109,8 @@ def serve_echo(endpoint: str, deployment: str, t: int, r: int, parent_pid: int |
         return encode_message(TraceReply(request_id=req.request_id, trace=trace))
 
     with ZenohBus(ZenohOptions(mode="client", connect=[endpoint])) as bus:
-        bus.serve(keys.agent_solve(deployment, ECHO_ID), handle)
+        # The agents' own traffic class (express, data_high): the path a real piece takes.
+        bus.serve(keys.agent_solve(deployment, ECHO_ID), handle, qos=SOLVE)
         bus.declare_alive(keys.alive_agent(deployment, ECHO_ID))
         print("echo ready", flush=True)
         runtime.wait()
@@ -142,6 +144,7 @@ def run_bench(
     from protocol import keys
     from protocol.bus.zenoh_bus import ZenohBus, ZenohOptions
     from protocol.messages import SolveRequest, encode_message
+    from protocol.qos import SOLVE
 
     status = status or sys.stderr
     deployment = f"bench-{os.getpid()}-{uuid.uuid4().hex[:6]}"
@@ -169,7 +172,7 @@ def run_bench(
                         method="trace", direction=np.full(lambda_size, 0.5), t_end=1.0))
 
                 for i in range(20):  # warm-up
-                    bus.request(key, payload(-1 - i), 10.0)
+                    bus.request(key, payload(-1 - i), 10.0, SOLVE)
                 print(f"bench: latency over {requests} sequential requests", file=status,
                       flush=True)
                 lat: list[float] = []
@@ -178,7 +181,7 @@ def run_bench(
                 for i in range(requests):
                     data = payload(i)
                     t0 = time.perf_counter()
-                    reply = bus.request(key, data, 10.0)
+                    reply = bus.request(key, data, 10.0, SOLVE)
                     lat.append(time.perf_counter() - t0)
                     reply_bytes = len(reply)
                     if time.perf_counter() > t_end:
@@ -194,7 +197,7 @@ def run_bench(
                 while done < requests and time.perf_counter() < t_end:
                     while len(inflight) < window and i < requests:
                         data = payload(10_000 + i)
-                        inflight.append((bus.request_async(key, data, 10.0), len(data)))
+                        inflight.append((bus.request_async(key, data, 10.0, SOLVE), len(data)))
                         i += 1
                     pending, nbytes = inflight.pop(0)
                     moved += len(pending.result()) + nbytes
