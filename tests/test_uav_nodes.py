@@ -6,6 +6,7 @@ import dataclasses
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -168,3 +169,18 @@ def test_cli_json_and_bad_input(tmp_path):
         r = _cli("simulate", *bad)
         assert r.returncode == 2
         assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize(("field", "value"), [("central_formation", "psychic"),
+                                              ("follower_prediction", "oracle")])
+def test_scenario_with_an_unknown_reading_is_refused_in_one_line(tmp_path, field, value):
+    data = json.loads((Path(__file__).parents[1] / "agents/uav/scenarios/formation.json")
+                      .read_text())
+    data[field] = value
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(ValueError, match=field):
+        load(str(path))
+    r = _cli("simulate", "--scenario", str(path), "--duration", "3")
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr and field in r.stderr
