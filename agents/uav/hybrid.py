@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import daqp
 import numpy as np
@@ -86,7 +86,8 @@ class HybridParams:
         positions (0: all ``N``); DESIGN.md's "shorter binary horizon" lever.
     time_limit : float
         daqp's time limit (s, 0: none); on expiry the best plan found so far is
-        used if it is feasible (status ``"time_limit"``).
+        used if it is feasible (status ``"time_limit"``). With ``lazy_pairs`` it is
+        the limit of the whole step, shared by its MIQPs.
     lazy_pairs : bool
         Vehicle pairs as lazy constraints: solve without them, add the (pair, step)
         constraints the plan violates, solve again until it violates none; vehicles
@@ -509,7 +510,12 @@ def _solve_lazy_pairs(prob: HybridProblem, p: HybridParams) -> HybridSolution:
         dR = np.zeros((V, p.N, 3))
         cost, status, n_bin = 0.0, "optimal", 0
         for comp in _components(prob, imposed):
-            sol = _solve_once(_restrict(prob, comp, imposed), p)
+            budget = p
+            if p.time_limit > 0:
+                # One time limit for the whole planning step, shared by its MIQPs.
+                left = p.time_limit - (time.perf_counter() - t0)
+                budget = replace(p, time_limit=max(left, 1e-3))
+            sol = _solve_once(_restrict(prob, comp, imposed), budget)
             dR[comp] = sol.dR
             cost += sol.cost
             n_bin += sol.n_bin
