@@ -25,6 +25,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import uuid
 from collections.abc import Callable, Sequence
@@ -445,8 +446,7 @@ def launch(
         raise LaunchError(f"solve failed: {exc}") from None
     finally:
         if client is not None:
-            with contextlib.suppress(Exception):
-                client.close()
+            _close_within(client.close, _CLIENT_CLOSE_S, "the client's bus session")
         group.stop()
         if in_main:
             signal.signal(signal.SIGTERM, previous)
@@ -454,9 +454,31 @@ def launch(
             tmp.cleanup()
 
 
-def _in_main_thread() -> bool:
-    import threading
+#: How long the launcher waits for its client's session to close before stopping the
+#: processes anyway.
+_CLIENT_CLOSE_S = 5.0
 
+
+def _close_within(close: Callable[[], None], timeout_s: float, what: str) -> None:
+    """Call ``close`` on a helper thread and give up waiting after ``timeout_s``.
+
+    A bus session that does not close must not keep Ctrl-C (or SIGTERM) from
+    stopping the processes.
+    """
+    done = threading.Event()
+
+    def run() -> None:
+        with contextlib.suppress(Exception):
+            close()
+        done.set()
+
+    threading.Thread(target=run, name="launch-close", daemon=True).start()
+    if not done.wait(timeout_s):
+        print(f"paracoord launch: {what} did not close within {timeout_s:g} s; stopping the "
+              "processes anyway", file=sys.stderr, flush=True)
+
+
+def _in_main_thread() -> bool:
     return threading.current_thread() is threading.main_thread()
 
 

@@ -203,7 +203,15 @@ def test_hold_submit_update_status_then_sigint(procs, tmp_path):
     assert status["solves"] == 3 and len(status["agents"]) == 3
 
     p.send_signal(signal.SIGINT)
-    _out, err = p.communicate(timeout=30)
+    try:
+        _out, err = p.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        p.send_signal(signal.SIGUSR1)  # every thread's stack to stderr (faulthandler)
+        time.sleep(1.0)
+        p.kill()
+        _out, err = p.communicate(timeout=10)
+        pytest.fail("launch --hold did not stop 30 s after SIGINT; its threads:\n"
+                    + err.decode(errors="replace")[-6000:])
     assert p.returncode == 130, err.decode()
     assert "interrupted" in err.decode() and "Traceback" not in err.decode()
     assert wait_gone(deployment) == []
@@ -257,6 +265,31 @@ def procs_env():
 
 def root():
     return ROOT
+
+
+def test_a_client_session_that_does_not_close_does_not_keep_launch_from_stopping(capsys):
+    from paracoord.launch import _close_within
+
+    closed = []
+    _close_within(lambda: closed.append(True), 5.0, "the test session")
+    assert closed == [True] and capsys.readouterr().err == ""
+    t0 = time.monotonic()
+    _close_within(lambda: time.sleep(30.0), 0.3, "the test session")
+    assert time.monotonic() - t0 < 5.0
+    assert "did not close within 0.3 s" in capsys.readouterr().err
+
+
+def test_sigusr1_prints_every_thread_of_a_paracoord_process(procs):
+    from paracoord.router import free_port, wait_for_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    p = procs.start(cli("router", "--listen", endpoint, "--deployment", unique("usr1")))
+    assert wait_for_port(endpoint, 30.0)
+    p.send_signal(signal.SIGUSR1)
+    time.sleep(1.0)
+    p.terminate()
+    _out, err = p.communicate(timeout=30)
+    assert "Current thread" in err.decode() or "Thread 0x" in err.decode(), err.decode()
 
 
 def test_no_leaked_children_at_the_end():
