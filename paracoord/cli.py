@@ -12,6 +12,7 @@ The launcher starts its child processes as ``python -m paracoord.cli ...``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import faulthandler
 import importlib
 import os
@@ -61,12 +62,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _install_signal_handlers() -> None:
+    """SIGINT stops every command; SIGUSR1 prints every thread's stack to stderr."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        # A background job of a non-interactive shell starts with SIGINT ignored (and
+        # would then ignore `kill -INT`); every paracoord command stops on SIGINT.
+        with contextlib.suppress(ValueError):  # not the main thread: leave it
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+    if hasattr(signal, "SIGUSR1"):
+        # `kill -USR1 <pid>`: how a stuck process (router, coordinator, agent,
+        # launcher) tells where it is stuck. Not when stderr is no file (in-process use).
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            faulthandler.register(signal.SIGUSR1, all_threads=True)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``paracoord`` console script."""
-    if hasattr(signal, "SIGUSR1"):
-        # `kill -USR1 <pid>` prints every thread's stack to stderr: how a stuck process
-        # (router, coordinator, agent, launcher) tells where it is stuck.
-        faulthandler.register(signal.SIGUSR1, all_threads=True)
+    _install_signal_handlers()
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.func is None:

@@ -168,7 +168,10 @@ def test_hold_submit_update_status_then_sigint(procs, tmp_path):
     from protocol.qpformat import save_problem
 
     deployment = unique("hold")
-    p = procs.start(_launch_argv(deployment, "--json", "--hold"))
+    # Started with SIGINT ignored, as a background job of a non-interactive shell is (a
+    # test run started that way once hung here): SIGINT must stop it all the same.
+    p = procs.start(_launch_argv(deployment, "--json", "--hold"),
+                    preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     line = read_line_with(p, '"result"', 90)
     doc = json.loads(line)
     endpoint = doc["endpoint"]
