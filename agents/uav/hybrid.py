@@ -505,22 +505,27 @@ def _solve_lazy_pairs(prob: HybridProblem, p: HybridParams) -> HybridSolution:
     t0 = time.perf_counter()
     V = prob.p0.shape[0]
     imposed: set[tuple[int, int]] = set()
+    # A component whose vehicles and imposed pairs did not change keeps its plan.
+    solved: dict[tuple[tuple[int, ...], frozenset[tuple[int, int]]], HybridSolution] = {}
     solves = nodes = n_bin = 0
     while True:
         dR = np.zeros((V, p.N, 3))
         cost, status, n_bin = 0.0, "optimal", 0
         for comp in _components(prob, imposed):
-            budget = p
-            if p.time_limit > 0:
-                # One time limit for the whole planning step, shared by its MIQPs.
-                left = p.time_limit - (time.perf_counter() - t0)
-                budget = replace(p, time_limit=max(left, 1e-3))
-            sol = _solve_once(_restrict(prob, comp, imposed), budget)
+            key = (tuple(comp), frozenset(kj for kj in imposed if prob.pairs[kj[0]][0] in comp))
+            sol = solved.get(key)
+            if sol is None:
+                budget = p
+                if p.time_limit > 0:
+                    # One time limit for the whole planning step, shared by its MIQPs.
+                    left = p.time_limit - (time.perf_counter() - t0)
+                    budget = replace(p, time_limit=max(left, 1e-3))
+                sol = solved[key] = _solve_once(_restrict(prob, comp, imposed), budget)
+                nodes += sol.nodes
+                solves += 1
             dR[comp] = sol.dR
             cost += sol.cost
             n_bin += sol.n_bin
-            nodes += sol.nodes
-            solves += 1
             status = max(status, sol.status, key=_STATUS_RANK.__getitem__)
         missing = _pair_violations(prob, p, dR) - imposed
         if not missing:
