@@ -73,7 +73,8 @@ def _cmd(args: argparse.Namespace) -> int:
     from paracoord.cli_args import EXIT_USAGE, report_error
     from plants.quadcopter import T_S, simulate_interval
 
-    bad = [p for p in args.planners.split(",") if p not in PLANNERS]
+    names = args.planners.split(",")
+    bad = [p for p in names if p not in PLANNERS]
     if bad or not args.duration > 0:
         what = f"--planners: unknown {bad}, expected some of {list(PLANNERS)}" if bad else \
             f"--duration: must be positive, got {args.duration}"
@@ -92,8 +93,8 @@ def _cmd(args: argparse.Namespace) -> int:
     out["linear_mpc_alone_ms"] = {"mean": 1e3 * float(np.mean(ts)),
                                   "max": 1e3 * float(np.max(ts)), "steps": len(ts)}
     runs = {}
-    planners = [(p, p, sc) for p in args.planners.split(",")]
-    if "centralized" in args.planners.split(",") and not args.no_levers:
+    planners = [(p, p, sc) for p in names]
+    if "centralized" in names and not args.no_levers:
         # The lazy-pair lever, measured in the same run: every pair in one team MIQP.
         planners.append(("centralized_all_pairs", "centralized",
                          replace(sc, central=replace(sc.central, lazy_pairs=False))))

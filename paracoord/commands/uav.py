@@ -64,7 +64,7 @@ def run_report(res: Any) -> dict[str, Any]:
                                 for k in ("optimal", "time_limit", "incumbent", "hold")}
         out["binaries_max"] = max(s["n_bin"] for s in st)
         out["bnb_nodes_max"] = max(s["nodes"] for s in st)
-        # More MIQPs than components: a relaxed plan violated a vehicle pair (lazy pairs).
+        # Steps where a relaxed plan violated a vehicle pair and pairs were added (lazy pairs).
         out["steps_with_pairs_added"] = sum(1 for s in st if s.get("pairs_added", 0) > 0)
     return out
 
