@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agents.qp.kkt import ActiveSetFactor, _stacked_row
+from agents.qp.kkt import ActiveSetFactor
 from agents.qp.local_qp import LocalQP, SingularActiveSetError
 
 __all__ = ["ActiveSetState", "HomotopyError", "PathSegment", "follow", "warm_start_data"]
@@ -128,9 +128,7 @@ class _Projection:
 
 def _project(qp: LocalQP, kkt: ActiveSetFactor, row: int) -> _Projection:
     p, q, cpc = kkt.projection_full(row)
-    a = _stacked_row(qp, row)
-    hmax = max(float(np.max(np.abs(qp.H.diagonal()), initial=0.0)), 1e-300)
-    return _Projection(p, q, cpc, cpc <= _DEPENDENCE_TOL * float(a @ a) / hmax)
+    return _Projection(p, q, cpc, cpc <= _DEPENDENCE_TOL * float(qp.row_sq[row]) / qp.h_diag_max)
 
 
 def follow(
@@ -202,6 +200,8 @@ def follow(
     in_active[kkt.active] = True
     Cx = qp.rows_times(x)
     direction: tuple[np.ndarray, np.ndarray] | None = None
+    refreshed = True
+    step = slope = curvature = 0.0
     while True:
         if direction is None:
             dx, dmu = kkt.solve(dg, kkt.active_values(dbl, dbu))
@@ -209,9 +209,17 @@ def follow(
             dx, dmu = direction
         Cdx = qp.rows_times(dx)
         if record:
-            coupling0 = qp.Mm @ x
+            if segments and not refreshed and not rays.moving_bounds:
+                # Along the last segment the point moved by ``step dx``: the coupling image
+                # is affine, and the local dual (slope dg'x, curvature dg'dx) quadratic.
+                last = segments[-1]
+                coupling0 = last.coupling0 + step * last.coupling_rate
+                value0 = last.value0 + step * slope + 0.5 * step * step * curvature
+            else:
+                coupling0 = qp.Mm @ x
+                value0 = float(0.5 * x @ (qp.Hm @ x) + (g0 + t * dg) @ x)
             rate = qp.Mm @ dx
-            value0 = float(0.5 * x @ (qp.Hm @ x) + (g0 + t * dg) @ x)
+            slope, curvature = float(dg @ x), float(dg @ dx)
             segments.append(PathSegment(t, t_end, coupling0, rate, value0, updates,
                                         kkt.active.copy(), kkt.upper.copy()))
             updates = []
@@ -253,7 +261,9 @@ def follow(
             Cx = qp.rows_times(x)
             since_refresh = 0
             direction = None
+            refreshed = True
         else:
+            refreshed = False
             x = x + step * dx
             mu = mu_bp
             mu[row] = 0.0
@@ -295,47 +305,60 @@ class _RayData:
         self.dscale = 1.0 + float(np.max(np.abs(dg), initial=0.0)) + float(
             np.max(np.abs(self.dbu), initial=0.0)) + float(np.max(np.abs(self.dbl), initial=0.0))
         self.ineq_rows = ~qp.is_eq
+        self.moving_bounds = bool(np.any(self.dbu) or np.any(self.dbl))
 
     def ratio_test(self, kkt: ActiveSetFactor, in_active: np.ndarray, Cx: np.ndarray,
                    Cdx: np.ndarray, mu: np.ndarray, dmu: np.ndarray, t: float, room: float,
                    dx_size: float = 0.0) -> tuple[float, int, bool, bool]:
         """First event within ``room``: ``(step, row, joins, upper_side)`` (``row = -1``: none).
 
-        One vector of candidate steps per kind of event (a row reaching its upper or
-        lower bound, an active inequality's multiplier reaching zero); infinite where
-        the event cannot happen. A row's rate below the rounding of ``C dx``
-        (``|c| max|dx|``) is no rate: a row that the active set holds at its bound
-        (dependent on the active rows) has such a rate, and taking it for one made
-        two such rows trade places forever (EPANET ky12, 24 h).
+        The candidates of each kind of event (a row reaching its upper or lower bound,
+        an active inequality's multiplier reaching zero) are the rows moving towards
+        it; their steps are computed on those rows only. A row's rate below the
+        rounding of ``C dx`` (``|c| max|dx|``) is no rate: a row that the active set
+        holds at its bound (dependent on the active rows) has such a rate, and
+        taking it for one made two such rows trade places forever (EPANET ky12, 24 h).
         """
-        tol_rate = 1e-13 * (self.dscale + np.abs(Cdx)) + _RATE_ROUNDING * dx_size * self.qp.row_l1
+        absC = np.abs(Cdx)
+        tol_rate = 1e-13 * (self.dscale + absC) + (_RATE_ROUNDING * dx_size) * self.qp.row_l1
         inactive = ~in_active
-        rate_up = Cdx - self.dbu
-        rate_lo = self.dbl - Cdx
-        up = inactive & self.fin_up & (rate_up > tol_rate)
-        lo = inactive & self.fin_lo & (rate_lo > tol_rate)
-        steps_up = np.full(Cx.shape, np.inf)
-        steps_lo = np.full(Cx.shape, np.inf)
-        np.divide(np.maximum(self.bu0 + t * self.dbu - Cx, 0.0), rate_up, out=steps_up, where=up)
-        np.divide(np.maximum(Cx - self.bl0 - t * self.dbl, 0.0), rate_lo, out=steps_lo, where=lo)
-        iu = int(np.argmin(steps_up))
-        il = int(np.argmin(steps_lo))
-        best, row, joins, upper = float(steps_up[iu]), iu, True, True
-        if steps_lo[il] < best:
-            best, row, upper = float(steps_lo[il]), il, False
+        if self.moving_bounds:
+            rate_up = Cdx - self.dbu
+            rate_lo = self.dbl - Cdx
+        else:
+            rate_up, rate_lo = Cdx, -Cdx
+        best, row, joins, upper = np.inf, -1, True, True
+        up = np.flatnonzero(inactive & self.fin_up & (rate_up > tol_rate))
+        if up.size:
+            gap = self.bu0[up] - Cx[up]
+            if self.moving_bounds:
+                gap += t * self.dbu[up]
+            steps = np.maximum(gap, 0.0) / rate_up[up]
+            i = int(np.argmin(steps))
+            best, row = float(steps[i]), int(up[i])
+        lo = np.flatnonzero(inactive & self.fin_lo & (rate_lo > tol_rate))
+        if lo.size:
+            gap = Cx[lo] - self.bl0[lo]
+            if self.moving_bounds:
+                gap -= t * self.dbl[lo]
+            steps = np.maximum(gap, 0.0) / rate_lo[lo]
+            i = int(np.argmin(steps))
+            if steps[i] < best:
+                best, row, upper = float(steps[i]), int(lo[i]), False
         ineq = self.ineq_rows[kkt.active]
         if ineq.any():
             act = kkt.active[ineq]
             sign = np.where(kkt.upper[ineq], 1.0, -1.0)
-            m, dm = sign * mu[act], sign * dmu[act]
+            dm = sign * dmu[act]
             mu_tol = 1e-13 * (1.0 + float(np.max(np.abs(mu), initial=0.0)) + np.abs(dm))
             # The signed multiplier (>= 0 on the active side) leaves when it falls to 0.
-            falling = dm < -mu_tol
-            steps = np.full(act.shape, np.inf)
-            np.divide(np.maximum(m, 0.0), -dm, out=steps, where=falling)
-            i = int(np.argmin(steps))
-            if steps[i] < best:
-                best, row, joins = float(steps[i]), int(act[i]), False
+            falling = np.flatnonzero(dm < -mu_tol)
+            if falling.size:
+                m = sign[falling] * mu[act[falling]]
+                steps = np.maximum(m, 0.0) / -dm[falling]
+                i = int(np.argmin(steps))
+                if steps[i] < best:
+                    best, row, joins = float(steps[i]), int(act[falling[i]]), False
         if not np.isfinite(best) or best > room:
             return room, -1, False, False
         return best, row, joins, upper

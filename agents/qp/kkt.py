@@ -280,6 +280,8 @@ class ActiveSetFactor:
         self._nb = 0
         self._S = np.zeros((0, 0))
         self._S_lu: tuple[np.ndarray, np.ndarray] | None = None
+        #: ``(stacked row, refactorizations, base solve)`` of the last projection.
+        self._base_solve: tuple[int, int, np.ndarray] | None = None
         self._set_active(active, base.upper)
 
     def _set_active(self, active: np.ndarray, upper: np.ndarray) -> None:
@@ -345,7 +347,14 @@ class ActiveSetFactor:
         if nb == self._B.shape[1]:
             raise RuntimeError("border capacity exceeded")
         b = self._column(kind, index)
-        y = self.base.solve_reduced(b)
+        stacked = index if kind == _FIX else self.qp.n + index if kind == _ROW else -1
+        cached = self._base_solve
+        if stacked >= 0 and cached is not None and cached[0] == stacked \
+                and cached[1] == self.refactorizations:
+            # The projection of a joining row solved the base with this very column.
+            y = cached[2]
+        else:
+            y = self.base.solve_reduced(b)
         cross = self._cross(kind, index)
         new = np.empty((nb + 1, nb + 1))
         new[:nb, :nb] = self._S
@@ -389,8 +398,11 @@ class ActiveSetFactor:
             k = self._find(_DROP, row - n)
             self._remove_border(k) if k >= 0 else self._add_border(_ROW, row - n)
         pos = int(np.searchsorted(self.active, row))
-        self._after_change(np.insert(self.active, pos, row),
-                           np.insert(self.upper, pos, bool(upper)))
+        # Slices, not np.insert: this runs at every kink, and np.insert costs 20 us.
+        self._after_change(
+            np.concatenate([self.active[:pos], np.array([row], dtype=np.int64),
+                            self.active[pos:]]),
+            np.concatenate([self.upper[:pos], np.array([bool(upper)]), self.upper[pos:]]))
 
     def leave(self, row: int) -> None:
         """Make stacked ``row`` inactive."""
@@ -412,11 +424,14 @@ class ActiveSetFactor:
 
     # -- solves ----------------------------------------------------------------------------------
 
-    def _bordered(self, r0: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _bordered(self, r0: np.ndarray, s: np.ndarray, row: int = -1
+                  ) -> tuple[np.ndarray, np.ndarray]:
         z0 = self.base.solve_reduced(r0)
+        if row >= 0:
+            self._base_solve = (row, self.refactorizations, z0)
         nb = self._nb
         if not nb:
-            return z0, np.zeros(0)
+            return z0.copy(), np.zeros(0)
         if self._S_lu is None:
             lu, piv, info = lapack.dgetrf(self._S)
             if info != 0:
@@ -514,7 +529,7 @@ class ActiveSetFactor:
         qp, n = self.qp, self.qp.n
         a = _stacked_row(qp, row)
         r0, s = self._rhs(a, np.zeros(qp.G.shape[0]), None)
-        z, y = self._bordered(r0, s)
+        z, y = self._bordered(r0, s, row)
         p = np.zeros(n)
         nu = self._assemble(z, y, p)
         p[self._fixed] = 0.0

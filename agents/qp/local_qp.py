@@ -67,6 +67,8 @@ class LocalQP:
         self.GT = self.G.T.tocsr()
         #: ``|c|_1`` of every stacked row (the scale of the rounding of ``c' x``).
         self.row_l1 = np.concatenate([np.ones(n), abs(self.G).sum(axis=1).A1])
+        #: ``|c|^2`` of every stacked row (the scale of ``c' P c`` in the dependence test).
+        self.row_sq = np.concatenate([np.ones(n), self.G.multiply(self.G).sum(axis=1).A1])
         lb = np.asarray(lb, dtype=float)
         ub = np.asarray(ub, dtype=float)
         beq = np.asarray(beq, dtype=float)
@@ -92,6 +94,8 @@ class LocalQP:
     def set_hessian(self, H: sp.spmatrix) -> None:
         """Replace the Hessian (same constraints), e.g. by ADMM's augmented one."""
         self.H = sp.csr_matrix(H, dtype=float)
+        #: ``max |diag H|`` (floored above zero): the curvature scale of the dependence test.
+        self.h_diag_max = max(float(np.max(np.abs(self.H.diagonal()), initial=0.0)), 1e-300)
         self.Hm = self.H.toarray() if self.H.shape[0] <= DENSE_OPERATORS else self.H
         Hc = self.H.tocoo()
         self._H_coo = (Hc.row.astype(np.int64), Hc.col.astype(np.int64), Hc.data)
