@@ -377,12 +377,14 @@ class BusTransport(AgentTransport):
             fields["lam"] = np.asarray(lam, dtype=float)
             fields["commit"] = None if commit is None else float(commit)
         elif method == "trace":
-            d, t_end, commit, max_changes, slope_rest = (*args, None, None, None)[:5]
+            d, t_end, commit, max_changes, slope_rest, extend = \
+                (*args, None, None, None, False)[:6]
             fields["direction"] = np.asarray(d, dtype=float)
             fields["t_end"] = float(t_end)
             fields["commit"] = None if commit is None else float(commit)
             fields["max_changes"] = None if max_changes is None else int(max_changes)
             fields["slope_rest"] = None if slope_rest is None else float(slope_rest)
+            fields["extend"] = bool(extend)
         elif method in ("point", "support", "ray"):
             (lam,) = args
             fields["lam"] = np.asarray(lam, dtype=float)

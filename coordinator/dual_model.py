@@ -42,15 +42,19 @@ class LineSearch:
         Increase of the dual from ``0`` to ``t``.
     breakpoints : int
         Kinks of the summed dual on ``[0, t_limit]``.
+    bounded : bool
+        The slope falls to zero within ``[0, t_limit]``: ``t`` is the maximizer on the
+        whole ray, not only on its traced part.
     """
 
     def __init__(self, t: float, t_limit: float, slope0: float, gain: float,
-                 breakpoints: int) -> None:
+                 breakpoints: int, bounded: bool = False) -> None:
         self.t = t
         self.t_limit = t_limit
         self.slope0 = slope0
         self.gain = gain
         self.breakpoints = breakpoints
+        self.bounded = bounded
 
 
 class DualModel:
@@ -163,7 +167,40 @@ class DualModel:
             t = float(t_lo + (t_hi - t_lo) * s_lo / (s_lo - s_hi)) if s_lo > s_hi else float(t_hi)
             t = min(max(t, t_lo), t_hi)
         gain = self._gain(t, starts, slopes, curvs, dn)
-        return LineSearch(t, float(t_limit), slope0, gain, int(grid.size - 2))
+        return LineSearch(t, float(t_limit), slope0, gain, int(grid.size - 2),
+                          bounded=bool(slope0 <= 0.0 or below.size))
+
+    def maximizer_bound(self, d: np.ndarray, traces: Mapping[str, DualTrace],
+                        t_end: float) -> float:
+        """A ``t`` beyond which the summed dual along ``d`` decreases (``t_end`` if none).
+
+        Beyond the end of its trace an agent's slope is at most its slope there (its
+        dual is concave); the sum of these bounds is nonincreasing and piecewise
+        linear, and where it reaches zero the summed slope is at most zero.
+        """
+        ends, starts, slopes, curvs = [], [], [], []
+        for name in self.names:
+            tr = traces[name]
+            di = d[self.rows[name]]
+            ends.append(tr.t_reached)
+            starts.append(tr.t)
+            slopes.append(tr.coupling @ di)
+            curvs.append(tr.rate @ di)
+        all_t = np.concatenate([*starts, np.asarray(ends)])
+        grid = np.unique(np.concatenate([[0.0], all_t[all_t < t_end], [t_end]]))
+        total = np.full(grid.size, -float(d @ self.n))
+        for s_i, a_i, b_i, e_i in zip(starts, slopes, curvs, ends, strict=True):
+            at = np.minimum(grid, e_i)
+            seg = np.searchsorted(s_i, at, side="right") - 1
+            total += a_i[seg] + (at - s_i[seg]) * b_i[seg]
+        below = np.flatnonzero(total <= 0.0)
+        if below.size == 0:
+            return float(t_end)
+        k = int(below[0])
+        if k == 0:
+            return 0.0
+        t_lo, t_hi, s_lo, s_hi = grid[k - 1], grid[k], total[k - 1], total[k]
+        return float(min(t_hi, t_lo + (t_hi - t_lo) * s_lo / (s_lo - s_hi)))
 
     @staticmethod
     def _gain(t: float, starts: list[np.ndarray], slopes: list[np.ndarray],

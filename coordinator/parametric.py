@@ -62,6 +62,16 @@ class ParametricSettings:
         cut short, halved back otherwise.
     max_trace_growth : int
         See ``max_trace_changes``.
+    extend_rays : bool
+        When a trace that stopped at its kink limit ends the ray before the summed
+        dual's maximizer, the agents concerned continue it in further rounds (with
+        twice the limit each time) until the maximizer is known: the Newton step
+        keeps its exact line search and the agents trace few kinks past the
+        maximizer. Off (the default): the coordinator steps to where the shortest
+        trace ended and takes a new Newton step from there. Each continuation is a
+        round of its own (``info["extension_rounds"]``). Measured on the
+        Barcelona-size 24 h loop: the exact maximizer of every long ray took more
+        Newton steps per warm step (20 against 11.4) than stepping to the cut.
     certificate_every : int
         While the residual stalls, ask the agents for an infeasibility
         certificate (support values) every this many rounds, first and then only
@@ -102,6 +112,7 @@ class ParametricSettings:
     radius_growth: float = 0.0
     max_trace_changes: int = 100
     max_trace_growth: int = 16
+    extend_rays: bool = False
     certificate_every: int = 8
     certificate_growth: float = 2.0
     max_prox_rounds: int = 100
@@ -125,6 +136,7 @@ class _Counters:
     coordinator_time_s: float = 0.0
     agent_wall_s: float = 0.0
     newton_steps: int = 0
+    extension_rounds: int = 0
     breakpoints: int = 0
     termination: str = ""
     dual_value: float = float("nan")
@@ -280,11 +292,25 @@ class ParametricCoordinator:
                                  total - slopes[name]) for name in self.names}, counters)
             t0 = time.perf_counter()
             search = model.line_search(d, traces)
+            extensions = 0
+            if s.extend_rays:
+                while not search.bounded and search.t_limit < t_end:
+                    counters.coordinator_time_s += time.perf_counter() - t0
+                    longer = self._extend(d, t_end, traces, None if limit is None
+                                          else limit << (extensions + 1), counters)
+                    t0 = time.perf_counter()
+                    if longer is None:
+                        break
+                    traces = longer
+                    extensions += 1
+                    search = model.line_search(d, traces)
+            counters.extension_rounds += extensions
             counters.breakpoints += search.breakpoints
             if s.max_trace_changes:
-                # An agent that stopped at its kink limit cut the ray short; when that cut
-                # decided the step, the next rays may go further.
-                cut = search.t_limit < t_end and search.t >= search.t_limit * (1 - 1e-9)
+                # An agent that stopped at its kink limit cut the ray short (or made the ray
+                # need extensions); the next rays may go further.
+                cut = extensions > 0 or (search.t_limit < t_end
+                                         and search.t >= search.t_limit * (1 - 1e-9))
                 self._trace_limit = min(s.max_trace_growth * s.max_trace_changes,
                                         2 * self._trace_limit) \
                     if cut else max(s.max_trace_changes, self._trace_limit // 2)
@@ -310,6 +336,35 @@ class ParametricCoordinator:
                 raise _InfeasibleError(
                     f"coupling multipliers exceed {s.divergence_bound:g}: the dual is "
                     "unbounded, the coupling constraints cannot be met")
+
+    def _extend(self, d: np.ndarray, t_end: float, traces: dict[str, DualTrace], limit: int,
+                counters: _Counters) -> dict[str, DualTrace] | None:
+        """One more round on the same ray: the agents that stopped short of the summed dual's
+        maximizer continue their traces.
+
+        The slope of an agent beyond the end of its trace is at most its slope there
+        (concavity); with that bound for every agent the summed slope falls to zero
+        by ``t_bound``, so the maximizer lies before it and only the traces that end
+        earlier are continued, each told the bound of the others' slopes.
+        """
+        t0 = time.perf_counter()
+        rows = self.model.rows
+        t_bound = self.model.maximizer_bound(d, traces, t_end)
+        short = [name for name in self.names if traces[name].t_reached < t_bound]
+        if not short:
+            return None
+        ends = {name: traces[name].slope(d[rows[name]], t_end) for name in self.names}
+        dn = float(d @ self.n)
+        args = {}
+        for name in short:
+            start = traces[name].t_reached
+            rest = sum(traces[o].slope(d[rows[o]], start) if traces[o].t_reached >= start
+                       else ends[o] for o in self.names if o != name) - dn
+            args[name] = (d[rows[name]], t_bound, None, limit, rest, True)
+        counters.coordinator_time_s += time.perf_counter() - t0
+        more: dict[str, DualTrace] = self._round("trace", args, counters)
+        return {name: traces[name].extended(more[name]) if name in more else traces[name]
+                for name in self.names}
 
     def _may_diverge(self, lam: np.ndarray) -> bool:
         """Whether a certificate request is due: the first one, or lambda grew since the last."""
@@ -478,6 +533,7 @@ class ParametricCoordinator:
             "coordinator_time_s": counters.coordinator_time_s,
             "agent_wall_s": counters.agent_wall_s,
             "newton_steps": counters.newton_steps,
+            "extension_rounds": counters.extension_rounds,
             "breakpoints": counters.breakpoints,
             "termination": counters.termination,
             "farkas_direction": self._farkas_direction,

@@ -105,12 +105,16 @@ def check_answer(name: str, rows: np.ndarray, n_vars: int | None, method: str,
             _finite(field, getattr(answer, field))
         t_end = float(request["t_end"])
         ts = np.asarray(answer.t, dtype=float)
-        if ts[0] != 0.0 or np.any(np.diff(ts) < 0) or not 0.0 <= answer.t_reached <= t_end \
+        # An extension continues the last ray where it stopped: it starts there.
+        extend = bool(request.get("extend"))
+        first = float(ts[0]) if extend and 0.0 <= ts[0] <= t_end else 0.0
+        if ts[0] != first or np.any(np.diff(ts) < 0) or not first <= answer.t_reached <= t_end \
                 or ts[-1] > answer.t_reached:
             raise ReplyMismatchError("t", f"segment starts do not lie in order in [0, {t_end:g}]")
         seg = np.asarray(answer.segment)
-        if r and (np.any(seg < 0) or np.any(seg >= m)):
-            raise ReplyMismatchError("segment", f"segment index outside [0, {m})")
+        low = 1 if extend else 0
+        if r and (np.any(seg < low) or np.any(seg >= m)):
+            raise ReplyMismatchError("segment", f"segment index outside [{low}, {m})")
     elif method in ("point", "augmented"):
         if not isinstance(answer, DualPoint):
             raise ReplyMismatchError("type", f"{type(answer).__name__} for a {method} request")

@@ -14,7 +14,8 @@ interface:
 Methods an agent serves (the ``method`` argument of :meth:`AgentTransport.call`):
 
 ``"piece"``     args ``(lam, commit)``   -> DualPiece   (parametric coordination)
-``"trace"``     args ``(d, t_end, commit, max_changes)`` -> DualTrace (homotopy along a ray)
+``"trace"``     args ``(d, t_end, commit, max_changes, slope_rest, extend)`` -> DualTrace
+                (homotopy along a ray; ``extend``: continue the last ray)
 ``"update"``    args ``(vectors,)``      -> None        (new f, b, beq, lb, ub in place)
 ``"point"``     args ``(lam,)``          -> DualPoint   (gradient coordination)
 ``"augmented"`` args ``(target, rho)``   -> DualPoint   (ADMM: min J + rho/2 |M x - target|^2)

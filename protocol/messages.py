@@ -330,6 +330,7 @@ class SolveRequest(Message):
     t_end: float | None = None
     max_changes: int | None = None
     slope_rest: float | None = None
+    extend: bool = False
     target: Array | None = None
     rho: float | None = None
 

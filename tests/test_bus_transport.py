@@ -20,7 +20,7 @@ from coordinator.bus_transport import (
     discover_agents,
     update_problem,
 )
-from coordinator.parametric import solve_parametric
+from coordinator.parametric import ParametricSettings, solve_parametric
 from coordinator.transport import InProcessTransport
 from plants.random_qp import random_problem
 from protocol import keys
@@ -205,6 +205,23 @@ def test_zenoh_processes_equal_inprocess(zenoh_env, subs, size, coupling, seed):
     assert_same_solution(res, ref)
     assert_same_calls(rec, ref_rec)
     assert set(transport.placement.values()) == {"a00", "a01", "a02"}
+
+
+def test_continued_rays_travel_over_the_bus(zenoh_env):
+    # Traces cut after every kink and continued on request: the same requests and the
+    # same answer over Zenoh as in process.
+    bus, deployment, _router, _procs = zenoh_env
+    problem = random_problem(3, 12, 6, 21, kind="weakly_active")
+    settings = ParametricSettings(max_trace_changes=1, max_trace_growth=1, extend_rays=True)
+    ref_rec = Recording(InProcessTransport(problem))
+    ref = solve_parametric(ref_rec, problem.n, settings)
+    transport = assign_problem(bus, deployment, problem, ["a00", "a01", "a02"],
+                               policy=RetryPolicy(timeout_s=20.0, retries=2))
+    rec = Recording(transport)
+    res = solve_parametric(rec, problem.n, settings)
+    assert ref.info["extension_rounds"] > 0
+    assert_same_solution(res, ref)
+    assert_same_calls(rec, ref_rec)
 
 
 def test_agent_from_file_is_kept_not_resent(zenoh_env, tmp_path):

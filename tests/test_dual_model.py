@@ -111,3 +111,32 @@ def test_newton_direction_does_not_depend_on_the_units_of_the_curvature(scale, f
     base = newton_direction(neg_q, grad, 1e-6, flat)
     scaled = newton_direction(scale * neg_q, grad, 1e-6, flat)
     np.testing.assert_allclose(scaled, base / scale, rtol=1e-9)
+
+
+def test_the_maximizer_bound_of_short_traces_lies_beyond_the_maximizer():
+    # Traces cut after a few kinks bound the summed dual's maximizer on the whole ray.
+    informative = 0
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        problem = random_problem(4, 20, 10, seed=seed)
+        whole = [LocalAgent(s) for s in problem.subproblems]
+        model = DualModel({a.name: a.rows for a in whole}, problem.n)
+        lam = rng.normal(size=problem.n.size)
+        for a in whole:
+            model.set_piece(a.piece(lam[a.rows]))
+        ascent = model.gradient()
+        d = 20.0 * ascent / np.max(np.abs(ascent))
+        search = model.line_search(d, {a.name: a.trace(d[a.rows], 1.0) for a in whole})
+        assert 0.0 < search.t < 1.0
+        for kinks in (1, 4, 8, 12):
+            short = [LocalAgent(s) for s in problem.subproblems]
+            for b in short:
+                b.piece(lam[b.rows])
+            cut = {b.name: b.trace(d[b.rows], 1.0, max_changes=kinks) for b in short}
+            bound = model.maximizer_bound(d, cut, 1.0)
+            assert search.t <= bound + 1e-12
+            informative += bound < 1.0
+            within = model.line_search(d, cut)
+            if within.bounded:
+                assert within.t == pytest.approx(search.t, abs=1e-12)
+    assert informative >= 3

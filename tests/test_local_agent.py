@@ -128,6 +128,69 @@ def test_commit_puts_the_agent_on_the_chosen_segment():
         agent.piece(lam, commit=2.0)
 
 
+@pytest.mark.parametrize("kind", DEGENERATE)
+def test_an_extended_trace_is_the_trace_in_one_go(kind):
+    rng = np.random.default_rng(13)
+    extended_kinks = 0
+    for one, parts in zip(_agents(kind, 4, size=20), _agents(kind, 4, size=20), strict=True):
+        lam = rng.normal(size=one.rows.size)
+        d = rng.normal(scale=4.0, size=lam.size)
+        one.piece(lam)
+        Q = parts.piece(lam).Q
+        whole = one.trace(d, 1.0)
+        trace = parts.trace(d, 1.0, max_changes=1)
+        while trace.t_reached < 1.0:
+            more = parts.trace(d, 1.0, max_changes=1, extend=True)
+            assert more.t[0] == trace.t_reached
+            extended_kinks += more.changes
+            trace = trace.extended(more)
+        # The same function of t (a degenerate detour may add zero-length segments) ...
+        scale = 1 + np.abs(whole.coupling).max()
+        for t in np.unique(np.concatenate([np.linspace(0, 1, 41), whole.t, trace.t])):
+            for tr in (whole, trace):
+                j = int(np.searchsorted(tr.t, t, side="right") - 1)
+                if tr is whole:
+                    ref = whole.coupling[j] + (t - whole.t[j]) * whole.rate[j]
+                    ref_value = whole.value[j] + (t - whole.t[j]) * (whole.coupling[j] @ d) \
+                        + 0.5 * (t - whole.t[j]) ** 2 * (whole.rate[j] @ d)
+                    continue
+                h = t - tr.t[j]
+                np.testing.assert_allclose(tr.coupling[j] + h * tr.rate[j], ref,
+                                           atol=1e-9 * scale)
+                value = tr.value[j] + h * (tr.coupling[j] @ d) + 0.5 * h * h * (tr.rate[j] @ d)
+                assert value == pytest.approx(ref_value, rel=1e-10, abs=1e-9)
+        # ... and the merged rank-one changes give the Hessian of every segment.
+        for j in range(trace.t.size):
+            use = trace.segment == j
+            Q = Q + (trace.V[:, use] * trace.sign[use]) @ trace.V[:, use].T
+            np.testing.assert_allclose(Q @ d, trace.rate[j],
+                                       atol=1e-8 * (1 + np.abs(trace.rate[j]).max()))
+        # A commit anywhere on the whole ray puts the agent there (independent check).
+        t_star = 0.5 * (trace.t[0] + trace.t[-1]) if trace.t.size > 1 else 0.5
+        report = parts.primal(lam + t_star * d, commit=t_star)
+        _v, _g, x_ref = _local_dual(parts.subproblem, parts.rows, lam + t_star * d)
+        np.testing.assert_allclose(report.x, x_ref, atol=1e-6 * (1 + np.abs(x_ref).max()))
+    assert extended_kinks > 0
+
+
+def test_an_extension_continues_only_the_last_ray():
+    rng = np.random.default_rng(3)
+    agent = _agents("generic", 8, size=25)[0]
+    lam = rng.normal(size=agent.rows.size)
+    with pytest.raises(AgentError, match="continues the last ray"):
+        agent.trace(np.ones(lam.size), 1.0, extend=True)
+    agent.piece(lam)
+    d = rng.normal(scale=5.0, size=lam.size)
+    trace = agent.trace(d, 1.0, max_changes=1)
+    assert trace.t_reached < 1.0
+    with pytest.raises(AgentError, match="continues the last ray"):
+        agent.trace(2 * d, 1.0, extend=True)
+    with pytest.raises(AgentError, match="before the ray's end"):
+        agent.trace(d, 0.5 * trace.t_reached, extend=True)
+    with pytest.raises(ValueError, match="does not continue"):
+        trace.extended(trace)
+
+
 def test_dense_reference_construction_agrees_above_the_size_threshold():
     """The banded KKT path against whitening with a dense Cholesky factor and QR."""
     from paracoord.launch import water_problem

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from coordinator.parametric import solve_parametric
+from coordinator.parametric import ParametricSettings, solve_parametric
 from coordinator.transport import InProcessTransport
 from plants.random_qp import FEASIBLE_KINDS, random_problem
 from tests.engine_oracle import UNIQUE_X_KINDS, assert_matches, max_local_violation, oracle
@@ -105,3 +105,23 @@ def test_warm_start_from_the_optimum_needs_one_round():
     assert warm.status == "optimal"
     assert warm.iterations == 1
     np.testing.assert_allclose(np.concatenate(warm.x), np.concatenate(first.x), atol=1e-9)
+
+
+@pytest.mark.parametrize("kind", ["generic", "licq", "weakly_active", "redundant"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_rays_continued_in_short_traces_take_the_same_newton_steps(kind, seed):
+    # Agents that stop after every kink and continue on request: the exact line search
+    # over the continued ray chooses the same steps as over rays traced in one go.
+    problem = random_problem(6, 25, 15, seed=seed, kind=kind)
+    reference = oracle(problem)
+    with InProcessTransport(problem) as transport:
+        whole = solve_parametric(transport, problem.n,
+                                 ParametricSettings(max_trace_changes=0, extend_rays=False))
+    with InProcessTransport(problem) as transport:
+        short = solve_parametric(transport, problem.n,
+                                 ParametricSettings(max_trace_changes=1, max_trace_growth=1,
+                                                    extend_rays=True))
+    assert_matches(short, reference, compare_x=kind in UNIQUE_X_KINDS)
+    assert short.info["extension_rounds"] > 0
+    assert short.info["newton_steps"] == whole.info["newton_steps"]
+    np.testing.assert_allclose(short.lam, whole.lam, atol=1e-9 * (1 + np.abs(whole.lam).max()))

@@ -216,7 +216,8 @@ class LocalAgent:
                          regularized=self.regularized)
 
     def trace(self, d: np.ndarray, t_end: float, commit: float | None = None,
-              max_changes: int | None = None, slope_rest: float | None = None) -> DualTrace:
+              max_changes: int | None = None, slope_rest: float | None = None,
+              extend: bool = False) -> DualTrace:
         """The local dual along ``lam + t d`` from the current point, ``t`` in ``[0, t_end]``.
 
         Parameters
@@ -233,6 +234,10 @@ class LocalAgent:
             The other agents' summed slope at ``t = 0`` minus ``d'n``: the agent
             stops where its own slope plus this falls below zero (the summed dual,
             concave, decreases from there on).
+        extend : bool
+            Continue the last ray, same ``d``, from where it stopped up to ``t_end``
+            (no ``commit``): the returned trace starts at that point, and a later
+            ``commit`` may choose any point of the whole ray.
 
         Returns
         -------
@@ -241,16 +246,46 @@ class LocalAgent:
         d = self._check_lam(d, "direction")
         if not (np.isfinite(t_end) and t_end >= 0):
             raise AgentError(self.name, "protocol", f"invalid ray end {t_end}")
+        limit = self.settings.max_trace_changes if max_changes is None else int(max_changes)
+        rest = None if slope_rest is None else float(slope_rest)
+        if extend:
+            return self._extend(d, float(t_end), commit, limit, rest)
         self._commit(commit)
         if self._lam is None:
             raise AgentError(self.name, "protocol", "a trace needs a piece first")
-        limit = self.settings.max_trace_changes if max_changes is None else int(max_changes)
-        segments, t_reached = self._solver.ray(self._qp.MTm @ d, float(t_end), limit,
-                                               None if slope_rest is None else float(slope_rest))
+        segments, t_reached = self._solver.ray(self._qp.MTm @ d, float(t_end), limit, rest)
         self._pending = _PendingRay(self._lam.copy(), d.copy(), segments, t_reached)
         if len(segments) > 1:
             self.solves += 1
         self._lam = self._lam + t_reached * d
+        return self._dual_trace(segments, t_reached)
+
+    def _extend(self, d: np.ndarray, t_end: float, commit: float | None, limit: int,
+                slope_rest: float | None) -> DualTrace:
+        """Continue the pending ray from its end (see :meth:`trace`)."""
+        pending = self._pending
+        if pending is None or commit is not None or not np.array_equal(pending.d, d):
+            raise AgentError(self.name, "protocol", "an extension continues the last ray: "
+                             "same direction, no commit in between")
+        start = pending.t_reached
+        if t_end < start:
+            raise AgentError(self.name, "protocol",
+                             f"extension to t={t_end} before the ray's end {start}")
+        segments, reached = self._solver.ray(self._qp.MTm @ d, t_end - start, limit,
+                                             slope_rest)
+        for seg in segments:
+            seg.t0 += start
+            seg.t1 += start
+        # The extension's first segment continues the ray's last one (same active set).
+        pending.segments[-1].t1 = segments[0].t1
+        pending.segments.extend(segments[1:])
+        pending.t_reached = start + reached
+        if len(segments) > 1:
+            self.solves += 1
+        self._lam = self._lam + reached * d
+        return self._dual_trace(segments, pending.t_reached)
+
+    def _dual_trace(self, segments: list[PathSegment], t_reached: float) -> DualTrace:
         m = len(segments)
         updates = [(j, s, v) for j, seg in enumerate(segments) for s, v in seg.updates]
         t = self.rows.size

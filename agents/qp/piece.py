@@ -103,6 +103,41 @@ class DualTrace:
         """Active-set changes along the ray."""
         return int(self.t.size - 1)
 
+    def extended(self, more: DualTrace) -> DualTrace:
+        """This trace followed by ``more``, the same ray continued from ``t_reached``.
+
+        ``more`` starts where this trace ends, on the same active set (its first
+        segment carries no Hessian change), so its first segment continues this
+        trace's last one and is dropped.
+
+        Raises
+        ------
+        ValueError
+            If ``more`` is not a continuation of this trace.
+        """
+        if more.agent != self.agent or more.t.size == 0 or more.t[0] != self.t_reached \
+                or np.any(more.segment == 0):
+            raise ValueError(f"trace of {more.agent} does not continue the ray of {self.agent} "
+                             f"at t={self.t_reached}")
+        m = self.t.size
+        return DualTrace(
+            agent=self.agent, rows=self.rows,
+            t=np.concatenate([self.t, more.t[1:]]),
+            coupling=np.vstack([self.coupling, more.coupling[1:]]),
+            rate=np.vstack([self.rate, more.rate[1:]]),
+            value=np.concatenate([self.value, more.value[1:]]),
+            V=np.hstack([self.V, more.V]),
+            sign=np.concatenate([self.sign, more.sign]),
+            segment=np.concatenate([self.segment, more.segment + (m - 1)]),
+            t_reached=more.t_reached,
+        )
+
+    def slope(self, d: np.ndarray, t: float) -> float:
+        """Slope of the local dual along ``d`` at ``min(t, t_reached)``."""
+        t = min(t, self.t_reached)
+        j = int(np.searchsorted(self.t, t, side="right") - 1)
+        return float(self.coupling[j] @ d + (t - self.t[j]) * (self.rate[j] @ d))
+
 
 @dataclass(frozen=True)
 class DualPoint:

@@ -427,7 +427,7 @@ class AgentServer:
             if msg.direction is None or msg.t_end is None:
                 raise ProtocolError("trace request needs direction and t_end", "direction")
             trace = agent.trace(np.asarray(msg.direction, dtype=float), float(msg.t_end),
-                                msg.commit, msg.max_changes, msg.slope_rest)
+                                msg.commit, msg.max_changes, msg.slope_rest, msg.extend)
             return TraceReply(request_id=rid, trace=trace_to_msg(trace))
         if method == "augmented":
             if msg.target is None or msg.rho is None:
