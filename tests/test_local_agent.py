@@ -15,6 +15,8 @@ from agents.qp.local_agent import LocalAgent
 from agents.qp.reference_piece import build_piece
 from coordinator.baselines.centralized import solve_centralized
 from plants.random_qp import random_problem
+from plants.water import MpcBuilder, auto_partition, medium_network
+from plants.water.mpc import stage_shift
 from protocol.problem import CoupledProblem, Subproblem, as_dense
 
 pytestmark = pytest.mark.timeout(300)
@@ -241,6 +243,65 @@ def test_in_place_update_keeps_the_active_set_and_is_exact():
     np.testing.assert_allclose(piece.gradient, grad, atol=1e-6 * (1 + np.abs(grad).max()))
     with pytest.raises(AgentError, match="shape"):
         agent.update_vectors(f=np.zeros(sub.n_vars + 1))
+
+
+def test_a_dependent_suggested_set_falls_back_to_the_next_one():
+    rng = np.random.default_rng(5)
+    sub = random_problem(2, 30, 5, seed=9).subproblems[0]
+    agent, fresh = LocalAgent(sub), LocalAgent(sub)
+    lam = rng.normal(size=agent.rows.size)
+    agent.piece(lam)
+    proposals = agent.stats["interior_point"]
+    f_new = sub.f + rng.normal(scale=0.3, size=sub.n_vars)
+    fresh.update_vectors(f=f_new)
+    reference = fresh.piece(lam)
+    # The new optimum's active set, suggested after a dependent one (every row active).
+    optimal = (fresh._solver.state.kkt.active.copy(), fresh._solver.state.kkt.upper.copy())
+    agent.update_vectors(f=f_new)
+    every = np.arange(agent._solver.qp.n_rows)
+    agent._solver.suggest(every, np.ones(every.size, dtype=bool), optimal)
+    piece = agent.piece(lam)
+    assert any("suggested active set" in f for f in agent._solver.stats.failures)
+    assert piece.changes == 0  # started from the second suggestion, already optimal
+    assert agent.stats["interior_point"] == proposals
+    value, grad, _x = _local_dual(dataclasses.replace(sub, f=f_new), agent.rows, lam)
+    assert piece.value == pytest.approx(value, rel=1e-8, abs=1e-8)
+    np.testing.assert_allclose(piece.gradient, grad, atol=1e-6 * (1 + np.abs(grad).max()))
+    np.testing.assert_allclose(piece.Q, reference.Q, atol=1e-8 * (1 + np.abs(reference.Q).max()))
+
+
+def test_a_shifted_update_keeps_the_new_last_stage_bounds_and_is_exact():
+    # Receding horizon: the new last stage has no predecessor; its variables keep their
+    # values in the shifted plan, and the first suggested set keeps their bound activity.
+    horizon = 6
+    net = medium_network(0)
+    builder = MpcBuilder(net, auto_partition(net, 2), horizon=horizon)
+    first = builder.build()
+    after = builder.build(x0=net.initial_volumes() * 0.95, start_hour=1)
+    rng = np.random.default_rng(1)
+    kept = 0
+    for sub, new in zip(first.subproblems, after.subproblems, strict=True):
+        agent = LocalAgent(sub)
+        lam = rng.normal(scale=1e-3, size=agent.rows.size)
+        agent.piece(lam)
+        before = agent._solver.state.kkt.active
+        per = sub.n_vars // horizon
+        last = np.arange(sub.n_vars - per, sub.n_vars)
+        was_bound = np.intersect1d(before, last)
+        shift = stage_shift(sub.n_vars, sub.n_eq, sub.n_ineq, horizon)
+        agent.update_vectors(f=new.f, b=new.b, beq=new.beq, lb=new.lb, ub=new.ub, shift=shift)
+        guesses = agent._solver._guesses
+        assert len(guesses) == 2
+        np.testing.assert_array_equal(np.intersect1d(guesses[0][0], last), was_bound)
+        assert np.intersect1d(guesses[1][0], last).size == 0
+        kept += was_bound.size
+        proposals = agent.stats["interior_point"]
+        piece = agent.piece(lam)
+        assert agent.stats["interior_point"] == proposals
+        value, grad, _x = _local_dual(new, agent.rows, lam)
+        assert piece.value == pytest.approx(value, rel=1e-8, abs=1e-8)
+        np.testing.assert_allclose(piece.gradient, grad, atol=1e-6 * (1 + np.abs(grad).max()))
+    assert kept > 0
 
 
 def test_singular_hessian_is_regularized_and_reported():

@@ -94,7 +94,7 @@ class PathSolver:
         self.bu = qp.bu.copy()
         self.stats = PathStats()
         self._ipm = None
-        self._guess: tuple[np.ndarray, np.ndarray] | None = None
+        self._guesses: list[tuple[np.ndarray, np.ndarray]] = []
 
     # -- data ------------------------------------------------------------------------------
 
@@ -104,9 +104,13 @@ class PathSolver:
         self.bu = np.asarray(bu, dtype=float).copy()
         self.g = None  # the state is no longer known optimal
 
-    def suggest(self, active: np.ndarray, upper: np.ndarray) -> None:
-        """An active set to try first at the next :meth:`move` (e.g. a shifted plan)."""
-        self._guess = (np.asarray(active, dtype=np.int64), np.asarray(upper, dtype=bool))
+    def suggest(self, active: np.ndarray, upper: np.ndarray,
+                *alternatives: tuple[np.ndarray, np.ndarray]) -> None:
+        """Active sets to try first at the next :meth:`move` (e.g. a shifted plan), in order:
+        ``(active, upper)``, then each of ``alternatives`` when the ones before are
+        dependent or their homotopy fails."""
+        self._guesses = [(np.asarray(a, dtype=np.int64), np.asarray(u, dtype=bool))
+                         for a, u in ((active, upper), *alternatives)]
 
     # -- moves -----------------------------------------------------------------------------
 
@@ -135,7 +139,7 @@ class PathSolver:
         return changes
 
     def _move(self, g: np.ndarray) -> int:
-        if self.state is not None and self.g is not None and self._guess is None:
+        if self.state is not None and self.g is not None and not self._guesses:
             if np.array_equal(g, self.g):
                 return 0
             zero = np.zeros(self.qp.n_rows)
@@ -146,12 +150,16 @@ class PathSolver:
                 return changes
             except (HomotopyError, SingularActiveSetError) as err:
                 self.stats.failures.append(f"ray: {err}")
-        start = self._start_set()
-        if start is not None:
+        guesses, self._guesses = self._guesses, []
+        start = self._start_set(guesses)
+        while start is not None:
             try:
                 return self._from(start, g)
             except (HomotopyError, SingularActiveSetError) as err:
                 self.stats.failures.append(f"warm start: {err}")
+            # The next suggested set, if any (the last optimal one was tried or is not
+            # the one to try).
+            start = self._start_set(guesses, last=False)
         try:
             return self._from(self._interior_point(g), g) + 1
         except (HomotopyError, SingularActiveSetError) as err:
@@ -165,15 +173,17 @@ class PathSolver:
                              f"no optimal active set found (tight interior point: {err})"
                              ) from None
 
-    def _start_set(self) -> ActiveSetFactor | None:
-        if self._guess is not None:
-            active, upper = self._guess
-            self._guess = None
+    def _start_set(self, guesses: list[tuple[np.ndarray, np.ndarray]], last: bool = True
+                   ) -> ActiveSetFactor | None:
+        """The first of ``guesses`` that factorizes (taken from the list), else (with
+        ``last``) the last optimal active set."""
+        while guesses:
+            active, upper = guesses.pop(0)
             try:
                 return ActiveSetFactor(self.qp, active, upper, self.max_borders)
             except SingularActiveSetError as err:
                 self.stats.failures.append(f"suggested active set: {err}")
-        if self.state is not None:
+        if last and self.state is not None:
             return self.state.kkt
         return None
 

@@ -593,7 +593,9 @@ def stage_shift(n_vars: int, n_eq: int, n_ineq: int, horizon: int) -> np.ndarray
     with the same count per stage. Entry ``r`` is the row of the previous step's
     problem that row ``r`` continues: the same constraint one stage later; ``-1``
     for the new last stage, which has no predecessor (repeating the previous last
-    stage's active rows there tends to make the guess linearly dependent).
+    stage's active rows there tends to make the guess linearly dependent; the
+    agents repeat only its active variable bounds, see
+    :meth:`agents.qp.local_agent.LocalAgent.update_vectors`).
 
     Parameters
     ----------
