@@ -184,3 +184,22 @@ def test_scenario_with_an_unknown_reading_is_refused_in_one_line(tmp_path, field
     r = _cli("simulate", "--scenario", str(path), "--duration", "3")
     assert r.returncode == 2
     assert "Traceback" not in r.stderr and field in r.stderr
+
+
+def test_the_simulator_publishes_the_start_states_before_the_scenario_starts():
+    # Over Zenoh a planner released just after t = 0 must not miss x(0) because the t = 0
+    # sample is still on its way: before the start the simulator publishes the start states.
+    from agents.hierarchical.components import Timebase
+    from agents.uav.nodes import UavSimulator
+
+    sc = load("formation")
+    sim = UavSimulator(sc, Timebase(t0=100.0, scale=0.5))
+    t_before = 100.0 - 3 * 0.5 * T_S
+    before = sim.step(t_before, Inputs(t_before, {}, {}))
+    assert set(before) == {f"state.{v}" for v in sc.names}
+    for v in sc.vehicles:
+        np.testing.assert_array_equal(before[f"state.{v.name}"].values[3:6], v.start)
+        assert not np.any(before[f"state.{v.name}"].values[[0, 1, 2, 6, 7, 8, 9, 10, 11]])
+    at_start = sim.step(100.0, Inputs(100.0, {}, {}))
+    for v in sc.names:
+        np.testing.assert_array_equal(at_start[f"state.{v}"].values, before[f"state.{v}"].values)

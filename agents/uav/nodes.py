@@ -95,7 +95,10 @@ class UavSimulator(Node):
     def step(self, t: float, inputs: Inputs) -> Mapping[str, Payload]:
         ts = self.tb.scenario_time(t)
         if ts < -0.5 * T_S:
-            return {}
+            # Before the start the vehicles stand at their start: publish it, so that a
+            # planner released just after t = 0 has x(0) even while the t = 0 sample is
+            # still on its way (over Zenoh it missed its first release that way).
+            return {f"state.{v}": Vector(values=self._s[v].copy()) for v in self.sc.names}
         k = round(ts / T_S)
         if self._k is not None and k > self._k:
             # In wall time a late simulator skips releases; the vehicles fly on meanwhile, so
