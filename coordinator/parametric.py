@@ -3,14 +3,16 @@
 
 The coordinator sees only what agents send. The first round asks every agent
 for its exact piece at the starting multipliers (value, gradient ``M_i x_i``,
-Hessian ``Q_i``). Every further round is one Newton step: the summed pieces
-give the (lightly damped) Newton direction ``d``; every agent follows its own
-optimal active set along ``lam + t d`` (a parametric QP in one parameter, the
-homotopy line search of qpDUNES) and returns its dual along the ray as an exact
-one-dimensional piecewise quadratic; the coordinator maximizes the exact sum
-along the ray, and with the next request tells the agents where it stopped
-(``commit``). An agent whose active set does not change on the ray does no
-solve. When the coupling residual at the new point is at rounding level the
+Hessian ``Q_i``). Then every Newton step: the summed pieces give the (lightly
+damped) Newton direction ``d``; every agent follows its own optimal active set
+along ``lam + t d`` (a parametric QP in one parameter, the homotopy line search
+of qpDUNES) and returns its dual along the ray as an exact one-dimensional
+piecewise quadratic; the coordinator maximizes the exact sum along the ray, and
+with the next request tells the agents where it stopped (``commit``). The
+agents trace a ray in chunks of kinks: a first round of a few kinks, and
+further rounds for the agents that stopped short of the maximizer (most of a
+long trace lay past it). An agent whose active set does not change on the ray
+does no solve. When the coupling residual at the new point is at rounding level the
 point is the exact dual optimum, and the agents' affine laws give the exact
 primal solution.
 """
@@ -63,15 +65,17 @@ class ParametricSettings:
     max_trace_growth : int
         See ``max_trace_changes``.
     extend_rays : bool
-        When a trace that stopped at its kink limit ends the ray before the summed
-        dual's maximizer, the agents concerned continue it in further rounds (with
-        twice the limit each time) until the maximizer is known: the Newton step
-        keeps its exact line search and the agents trace few kinks past the
-        maximizer. Off (the default): the coordinator steps to where the shortest
-        trace ended and takes a new Newton step from there. Each continuation is a
-        round of its own (``info["extension_rounds"]``). Measured on the
-        Barcelona-size 24 h loop: the exact maximizer of every long ray took more
-        Newton steps per warm step (20 against 11.4) than stepping to the cut.
+        Trace each ray lazily: the agents first cross at most ``first_trace_changes``
+        kinks; while the summed dual's maximizer lies beyond the traced part, the
+        agents that stopped short continue the same ray in another round (as many
+        kinks again as they traced), within the ray's limit of kinks (see
+        ``max_trace_changes``). The steps are those of traces made in one go; the
+        agents trace fewer kinks past the maximizer, and a ray can take several
+        rounds (``info["extension_rounds"]``). Barcelona-size 24 h closed loop, first
+        chunk 8: the same Newton steps, half the kinks traced, 40 % less time per
+        step, about twice the rounds.
+    first_trace_changes : int
+        See ``extend_rays``.
     certificate_every : int
         While the residual stalls, ask the agents for an infeasibility
         certificate (support values) every this many rounds, first and then only
@@ -112,7 +116,8 @@ class ParametricSettings:
     radius_growth: float = 0.0
     max_trace_changes: int = 100
     max_trace_growth: int = 16
-    extend_rays: bool = False
+    extend_rays: bool = True
+    first_trace_changes: int = 8
     certificate_every: int = 8
     certificate_growth: float = 2.0
     max_prox_rounds: int = 100
@@ -284,7 +289,9 @@ class ParametricCoordinator:
             t_end = min(s.t_max, reach / d_norm) if d_norm > 0 else s.t_max
             counters.newton_steps += 1
             counters.coordinator_time_s += time.perf_counter() - t0
-            limit = self._trace_limit
+            budget = self._trace_limit
+            lazy = s.extend_rays and budget is not None and s.first_trace_changes < budget
+            limit = s.first_trace_changes if lazy else budget
             slopes = {name: float(d[rows[name]] @ model.grad[name]) for name in self.names}
             total = sum(slopes.values()) - float(d @ self.n)
             traces: dict[str, DualTrace] = self._round(
@@ -292,25 +299,19 @@ class ParametricCoordinator:
                                  total - slopes[name]) for name in self.names}, counters)
             t0 = time.perf_counter()
             search = model.line_search(d, traces)
-            extensions = 0
-            if s.extend_rays:
-                while not search.bounded and search.t_limit < t_end:
-                    counters.coordinator_time_s += time.perf_counter() - t0
-                    longer = self._extend(d, t_end, traces, None if limit is None
-                                          else limit << (extensions + 1), counters)
-                    t0 = time.perf_counter()
-                    if longer is None:
-                        break
-                    traces = longer
-                    extensions += 1
-                    search = model.line_search(d, traces)
-            counters.extension_rounds += extensions
+            while lazy and not search.bounded and search.t_limit < t_end:
+                counters.coordinator_time_s += time.perf_counter() - t0
+                longer = self._extend(d, t_end, traces, search.t_limit, budget, counters)
+                t0 = time.perf_counter()
+                if longer is None:
+                    break
+                traces = longer
+                search = model.line_search(d, traces)
             counters.breakpoints += search.breakpoints
             if s.max_trace_changes:
-                # An agent that stopped at its kink limit cut the ray short (or made the ray
-                # need extensions); the next rays may go further.
-                cut = extensions > 0 or (search.t_limit < t_end
-                                         and search.t >= search.t_limit * (1 - 1e-9))
+                # An agent that stopped at its kink limit cut the ray short; when that cut
+                # decided the step, the next rays may go further.
+                cut = search.t_limit < t_end and search.t >= search.t_limit * (1 - 1e-9)
                 self._trace_limit = min(s.max_trace_growth * s.max_trace_changes,
                                         2 * self._trace_limit) \
                     if cut else max(s.max_trace_changes, self._trace_limit // 2)
@@ -337,22 +338,31 @@ class ParametricCoordinator:
                     f"coupling multipliers exceed {s.divergence_bound:g}: the dual is "
                     "unbounded, the coupling constraints cannot be met")
 
-    def _extend(self, d: np.ndarray, t_end: float, traces: dict[str, DualTrace], limit: int,
-                counters: _Counters) -> dict[str, DualTrace] | None:
+    def _extend(self, d: np.ndarray, t_end: float, traces: dict[str, DualTrace],
+                t_limit: float, budget: int, counters: _Counters
+                ) -> dict[str, DualTrace] | None:
         """One more round on the same ray: the agents that stopped short of the summed dual's
-        maximizer continue their traces.
+        maximizer continue their traces, each within ``budget`` kinks on this ray.
 
-        The slope of an agent beyond the end of its trace is at most its slope there
-        (concavity); with that bound for every agent the summed slope falls to zero
-        by ``t_bound``, so the maximizer lies before it and only the traces that end
-        earlier are continued, each told the bound of the others' slopes.
+        ``None`` when an agent that ends the traced part (at ``t_limit``) has used its
+        budget: the ray ends there, as it would have with traces of ``budget`` kinks in
+        one go. The slope of an agent beyond the end of its trace is at most its slope
+        there (concavity); with that bound for every agent the summed slope falls to
+        zero by ``t_bound``, so the maximizer lies before it: only the traces that end
+        earlier are continued, each told the bound of the others' slopes, with as
+        many kinks again as it has traced (at least the first chunk).
         """
         t0 = time.perf_counter()
+        s = self.settings
         rows = self.model.rows
-        t_bound = self.model.maximizer_bound(d, traces, t_end)
-        short = [name for name in self.names if traces[name].t_reached < t_bound]
-        if not short:
+        kinks = {name: int(np.count_nonzero(np.diff(traces[name].t) > 0)) for name in self.names}
+        if any(kinks[name] >= budget for name in self.names
+               if traces[name].t_reached <= t_limit):
+            counters.coordinator_time_s += time.perf_counter() - t0
             return None
+        t_bound = self.model.maximizer_bound(d, traces, t_end)
+        short = [name for name in self.names
+                 if traces[name].t_reached < t_bound and kinks[name] < budget]
         ends = {name: traces[name].slope(d[rows[name]], t_end) for name in self.names}
         dn = float(d @ self.n)
         args = {}
@@ -360,8 +370,12 @@ class ParametricCoordinator:
             start = traces[name].t_reached
             rest = sum(traces[o].slope(d[rows[o]], start) if traces[o].t_reached >= start
                        else ends[o] for o in self.names if o != name) - dn
-            args[name] = (d[rows[name]], t_bound, None, limit, rest, True)
+            chunk = min(max(kinks[name], s.first_trace_changes), budget - kinks[name])
+            args[name] = (d[rows[name]], t_bound, None, chunk, rest, True)
         counters.coordinator_time_s += time.perf_counter() - t0
+        if not args:
+            return None
+        counters.extension_rounds += 1
         more: dict[str, DualTrace] = self._round("trace", args, counters)
         return {name: traces[name].extended(more[name]) if name in more else traces[name]
                 for name in self.names}

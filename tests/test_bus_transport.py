@@ -208,11 +208,11 @@ def test_zenoh_processes_equal_inprocess(zenoh_env, subs, size, coupling, seed):
 
 
 def test_continued_rays_travel_over_the_bus(zenoh_env):
-    # Traces cut after every kink and continued on request: the same requests and the
+    # Rays traced one kink at first and continued on request: the same requests and the
     # same answer over Zenoh as in process.
     bus, deployment, _router, _procs = zenoh_env
     problem = random_problem(3, 12, 6, 21, kind="weakly_active")
-    settings = ParametricSettings(max_trace_changes=1, max_trace_growth=1, extend_rays=True)
+    settings = ParametricSettings(extend_rays=True, first_trace_changes=1)
     ref_rec = Recording(InProcessTransport(problem))
     ref = solve_parametric(ref_rec, problem.n, settings)
     transport = assign_problem(bus, deployment, problem, ["a00", "a01", "a02"],

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given
@@ -109,19 +111,20 @@ def test_warm_start_from_the_optimum_needs_one_round():
 
 @pytest.mark.parametrize("kind", ["generic", "licq", "weakly_active", "redundant"])
 @pytest.mark.parametrize("seed", [0, 1])
-def test_rays_continued_in_short_traces_take_the_same_newton_steps(kind, seed):
-    # Agents that stop after every kink and continue on request: the exact line search
-    # over the continued ray chooses the same steps as over rays traced in one go.
+def test_rays_traced_lazily_take_the_same_newton_steps(kind, seed):
+    # Agents that trace one kink at first and continue on request (within the same kink
+    # limit per ray): the exact line search chooses the steps of traces made in one go.
     problem = random_problem(6, 25, 15, seed=seed, kind=kind)
     reference = oracle(problem)
+    # A limit of 3 kinks per ray: chunks of 1 and 2 kinks reach it, a third must not pass it.
+    settings = ParametricSettings(max_trace_changes=3, max_trace_growth=1)
     with InProcessTransport(problem) as transport:
-        whole = solve_parametric(transport, problem.n,
-                                 ParametricSettings(max_trace_changes=0, extend_rays=False))
+        whole = solve_parametric(transport, problem.n, settings)
     with InProcessTransport(problem) as transport:
-        short = solve_parametric(transport, problem.n,
-                                 ParametricSettings(max_trace_changes=1, max_trace_growth=1,
-                                                    extend_rays=True))
-    assert_matches(short, reference, compare_x=kind in UNIQUE_X_KINDS)
-    assert short.info["extension_rounds"] > 0
-    assert short.info["newton_steps"] == whole.info["newton_steps"]
-    np.testing.assert_allclose(short.lam, whole.lam, atol=1e-9 * (1 + np.abs(whole.lam).max()))
+        lazy = solve_parametric(transport, problem.n, dataclasses.replace(
+            settings, extend_rays=True, first_trace_changes=1))
+    assert_matches(lazy, reference, compare_x=kind in UNIQUE_X_KINDS)
+    assert lazy.info["extension_rounds"] > 0
+    assert lazy.info["newton_steps"] == whole.info["newton_steps"]
+    assert lazy.iterations == whole.iterations + lazy.info["extension_rounds"]
+    np.testing.assert_allclose(lazy.lam, whole.lam, atol=1e-9 * (1 + np.abs(whole.lam).max()))

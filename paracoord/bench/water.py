@@ -341,7 +341,7 @@ def _flows_or_nan(layout: MpcLayout, result: SolveResult) -> np.ndarray | None:
 
 
 #: Per-step counters of the parametric method, copied from ``SolveResult.info``.
-_PARAMETRIC_COUNTS = ("newton_steps", "agent_answers", "served_from_region",
+_PARAMETRIC_COUNTS = ("newton_steps", "extension_rounds", "agent_answers", "served_from_region",
                       "active_set_changes", "useful_changes", "coordinator_time_s")
 #: Agent CPU phases summed over the run (``LocalAgent.stats``).
 _AGENT_PHASES = ("homotopy_s", "interior_point_s", "hessian_s")
