@@ -71,11 +71,13 @@ class ParametricSettings:
         kinks again as they traced), within the ray's limit of kinks (see
         ``max_trace_changes``). The steps are those of traces made in one go; the
         agents trace fewer kinks past the maximizer, and a ray can take several
-        rounds (``info["extension_rounds"]``). Barcelona-size 24 h closed loop, first
-        chunk 8: the same Newton steps, half the kinks traced, 40 % less time per
-        step, about twice the rounds.
+        rounds (``info["extension_rounds"]``).
     first_trace_changes : int
-        See ``extend_rays``.
+        Kinks of a ray's first chunk (see ``extend_rays``). Measured on the
+        Barcelona-size 24 h closed loop in process (warm step CPU time, rounds): one
+        go 1.28-1.34 s, 12.4 rounds; chunks of 8 0.79-0.80 s, 23.0 rounds; of 16
+        0.90-0.96 s, 15.4 rounds. Over Zenoh (Barcelona-size 10 h, cold) every
+        extra round costs a round trip: 16 was the fastest of the three there.
     certificate_every : int
         While the residual stalls, ask the agents for an infeasibility
         certificate (support values) every this many rounds, first and then only
@@ -117,7 +119,7 @@ class ParametricSettings:
     max_trace_changes: int = 100
     max_trace_growth: int = 16
     extend_rays: bool = True
-    first_trace_changes: int = 8
+    first_trace_changes: int = 16
     certificate_every: int = 8
     certificate_growth: float = 2.0
     max_prox_rounds: int = 100
