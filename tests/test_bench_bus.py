@@ -12,7 +12,7 @@ from tests.bus_helpers import ROOT, child_env, cli, wait_gone
 pytestmark = pytest.mark.timeout(120)
 
 FIELDS = ("latency_p50_ms", "latency_p99_ms", "pieces_per_s", "mb_per_s",
-          "newton_iterations_per_s", "distributed_over_inprocess", "problem")
+          "rounds_per_s", "newton_steps", "distributed_over_inprocess", "problem")
 
 
 def test_bench_bus_json():
@@ -34,7 +34,8 @@ def test_bench_bus_json():
         assert field in doc, field
     assert 0 < doc["latency_p50_ms"] <= doc["latency_p99_ms"]
     assert doc["pieces_per_s"] > 0 and doc["mb_per_s"] > 0
-    assert doc["newton_iterations_per_s"] > 0 and doc["distributed_over_inprocess"] > 0
+    assert doc["rounds_per_s"] > 0 and doc["newton_steps"] <= doc["rounds"]
+    assert doc["distributed_over_inprocess"] > 0
     assert doc["problem"]["subsystems"] == 2 and doc["problem"]["status"] == "optimal"
     assert doc["same_iterations"] is True and doc["max_lambda_diff"] <= 1e-9
     assert doc["piece"]["reply_bytes"] > 24 * (2 * 8 + 7) * 8  # coupling, rate and V arrays
