@@ -130,6 +130,14 @@ class ParametricSettings:
     damping_shrink: float = 4.0
     max_damping_shrink: float = 1e4
 
+    def __post_init__(self) -> None:
+        if self.max_trace_changes < 0 or self.max_trace_growth < 1:
+            raise ValueError("max_trace_changes must be >= 0 and max_trace_growth >= 1, got "
+                             f"{self.max_trace_changes} and {self.max_trace_growth}")
+        if self.first_trace_changes < 1:
+            raise ValueError(f"first_trace_changes must be >= 1 (a chunk of no kinks traces "
+                             f"nothing), got {self.first_trace_changes}")
+
 
 @dataclass
 class _Counters:

@@ -228,7 +228,7 @@ def settings_from_dict(cls: type[S], values: dict[str, Any] | None) -> S:
                             "settings")
     try:
         return cls(**values)
-    except TypeError as exc:
+    except (TypeError, ValueError) as exc:
         raise ProtocolError(f"invalid {cls.__name__}: {exc}", "settings") from exc
 
 

@@ -275,6 +275,9 @@ def test_result_and_settings_round_trip():
     assert settings_from_dict(AgentSettings, {}) == AgentSettings()
     with pytest.raises(ProtocolError, match="unknown ParametricSettings"):
         settings_from_dict(ParametricSettings, {"max_iter": 3})
+    # A lazy ray whose chunks trace no kink would never move: refused in one line.
+    with pytest.raises(ProtocolError, match="first_trace_changes must be >= 1"):
+        settings_from_dict(ParametricSettings, {"first_trace_changes": 0})
 
 
 def test_key_layout():
