@@ -517,6 +517,7 @@ def result_table(outcome: LaunchOutcome, problem: CoupledProblem) -> str:
         ("status", r.status),
         ("objective", "-" if r.objective is None else f"{r.objective:.10g}"),
         ("coordination rounds", str(r.iterations)),
+        ("Newton steps", str(r.info.get("newton_steps", "-"))),
         ("effective rounds", f"{r.effective_iterations:.2f}"),
         ("agent solves", str(r.info.get("agent_solves", "-"))),
         ("coupling residual", f"{r.coupling_residual:.3e}"),

@@ -158,10 +158,11 @@ def test_result_table():
     problem = random_problem(2, 3, 2, seed=0)
     res = SolveResult(method="parametric", status="optimal", objective=1.25, iterations=3,
                       coupling_residual=1e-12, info={"placement": {"s0": "a00", "s1": "a01"},
-                                                     "agent_solves": 5})
+                                                     "agent_solves": 5, "newton_steps": 2})
     text = result_table(LaunchOutcome(res, "d", "tcp/127.0.0.1:1", [["a00"], ["a01"]], 0.5,
                                       1.0, []), problem)
     assert "optimal" in text and "a01" in text and "1.25" in text and "agent solves" in text
+    assert "coordination rounds     3" in text and "Newton steps            2" in text
 
 
 def test_hold_submit_update_status_then_sigint(procs, tmp_path):
