@@ -157,9 +157,9 @@ class PathSolver:
                 return self._from(start, g)
             except (HomotopyError, SingularActiveSetError) as err:
                 self.stats.failures.append(f"warm start: {err}")
-            # The next suggested set, if any (the last optimal one was tried or is not
-            # the one to try).
-            start = self._start_set(guesses, last=False)
+            # The next suggested set, then the last optimal one (once).
+            tried_last = self.state is not None and start is self.state.kkt
+            start = self._start_set(guesses, last=not tried_last)
         try:
             return self._from(self._interior_point(g), g) + 1
         except (HomotopyError, SingularActiveSetError) as err:
