@@ -138,37 +138,16 @@ class DualModel:
         the slope crosses zero, or the end of the ray.
         """
         t_limit = min(tr.t_reached for tr in traces.values())
-        starts, slopes, curvs, owners = [], [], [], []
-        for i, name in enumerate(self.names):
-            tr = traces[name]
-            di = d[self.rows[name]]
-            starts.append(tr.t)
-            slopes.append(tr.coupling @ di)
-            curvs.append(tr.rate @ di)
-            owners.append(np.full(tr.t.size, i))
+        starts, slopes, curvs, ends = self._ray_pieces(d, traces)
         all_t = np.concatenate(starts)
         grid = np.unique(np.concatenate([[0.0], all_t[all_t < t_limit], [t_limit]]))
         dn = float(d @ self.n)
-        # Slope of the sum at every grid point: each agent on its segment containing it.
-        total = np.full(grid.size, -dn)
-        for s_i, a_i, b_i in zip(starts, slopes, curvs, strict=True):
-            seg = np.searchsorted(s_i, grid, side="right") - 1
-            total += a_i[seg] + (grid - s_i[seg]) * b_i[seg]
+        total = _summed_slope(grid, starts, slopes, curvs, ends, dn)
         slope0 = float(total[0])
-        below = np.flatnonzero(total <= 0.0)
-        if slope0 <= 0.0:
-            t = 0.0
-        elif below.size == 0:
-            t = float(t_limit)
-        else:
-            k = int(below[0])
-            t_lo, t_hi = grid[k - 1], grid[k]
-            s_lo, s_hi = total[k - 1], total[k]
-            t = float(t_lo + (t_hi - t_lo) * s_lo / (s_lo - s_hi)) if s_lo > s_hi else float(t_hi)
-            t = min(max(t, t_lo), t_hi)
+        bounded = bool(np.any(total <= 0.0))
+        t = _first_zero(grid, total, float(t_limit))
         gain = self._gain(t, starts, slopes, curvs, dn)
-        return LineSearch(t, float(t_limit), slope0, gain, int(grid.size - 2),
-                          bounded=bool(slope0 <= 0.0 or below.size))
+        return LineSearch(t, float(t_limit), slope0, gain, int(grid.size - 2), bounded=bounded)
 
     def maximizer_bound(self, d: np.ndarray, traces: Mapping[str, DualTrace],
                         t_end: float) -> float:
@@ -178,29 +157,24 @@ class DualModel:
         dual is concave); the sum of these bounds is nonincreasing and piecewise
         linear, and where it reaches zero the summed slope is at most zero.
         """
-        ends, starts, slopes, curvs = [], [], [], []
+        starts, slopes, curvs, ends = self._ray_pieces(d, traces)
+        all_t = np.concatenate([*starts, np.asarray(ends)])
+        grid = np.unique(np.concatenate([[0.0], all_t[all_t < t_end], [t_end]]))
+        total = _summed_slope(grid, starts, slopes, curvs, ends, float(d @ self.n))
+        return _first_zero(grid, total, float(t_end))
+
+    def _ray_pieces(self, d: np.ndarray, traces: Mapping[str, DualTrace]
+                    ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray], list[float]]:
+        """Per agent: segment starts, slopes at them and curvatures along ``d``, trace end."""
+        starts, slopes, curvs, ends = [], [], [], []
         for name in self.names:
             tr = traces[name]
             di = d[self.rows[name]]
-            ends.append(tr.t_reached)
             starts.append(tr.t)
             slopes.append(tr.coupling @ di)
             curvs.append(tr.rate @ di)
-        all_t = np.concatenate([*starts, np.asarray(ends)])
-        grid = np.unique(np.concatenate([[0.0], all_t[all_t < t_end], [t_end]]))
-        total = np.full(grid.size, -float(d @ self.n))
-        for s_i, a_i, b_i, e_i in zip(starts, slopes, curvs, ends, strict=True):
-            at = np.minimum(grid, e_i)
-            seg = np.searchsorted(s_i, at, side="right") - 1
-            total += a_i[seg] + (at - s_i[seg]) * b_i[seg]
-        below = np.flatnonzero(total <= 0.0)
-        if below.size == 0:
-            return float(t_end)
-        k = int(below[0])
-        if k == 0:
-            return 0.0
-        t_lo, t_hi, s_lo, s_hi = grid[k - 1], grid[k], total[k - 1], total[k]
-        return float(min(t_hi, t_lo + (t_hi - t_lo) * s_lo / (s_lo - s_hi)))
+            ends.append(tr.t_reached)
+        return starts, slopes, curvs, ends
 
     @staticmethod
     def _gain(t: float, starts: list[np.ndarray], slopes: list[np.ndarray],
@@ -244,6 +218,32 @@ class DualModel:
                 V = tr.V[:, use]
                 self.Q[name] = self.Q[name] + (V * tr.sign[use]) @ V.T
         return moved
+
+
+def _summed_slope(grid: np.ndarray, starts: list[np.ndarray], slopes: list[np.ndarray],
+                  curvs: list[np.ndarray], ends: list[float], dn: float) -> np.ndarray:
+    """Slope of the summed dual at every grid point: each agent on its segment containing
+    it, and beyond the end of its trace its slope there (a bound, the dual being concave)."""
+    total = np.full(grid.size, -dn)
+    for s_i, a_i, b_i, e_i in zip(starts, slopes, curvs, ends, strict=True):
+        at = np.minimum(grid, e_i)
+        seg = np.searchsorted(s_i, at, side="right") - 1
+        total += a_i[seg] + (at - s_i[seg]) * b_i[seg]
+    return total
+
+
+def _first_zero(grid: np.ndarray, slope: np.ndarray, default: float) -> float:
+    """Where a nonincreasing piecewise-linear slope on ``grid`` first reaches zero
+    (``default`` if it stays positive)."""
+    below = np.flatnonzero(slope <= 0.0)
+    if below.size == 0:
+        return default
+    k = int(below[0])
+    if k == 0:
+        return float(grid[0])
+    t_lo, t_hi, s_lo, s_hi = grid[k - 1], grid[k], slope[k - 1], slope[k]
+    t = float(t_lo + (t_hi - t_lo) * s_lo / (s_lo - s_hi)) if s_lo > s_hi else float(t_hi)
+    return min(max(t, float(t_lo)), float(t_hi))
 
 
 class _HessianPattern:
