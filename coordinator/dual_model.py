@@ -163,6 +163,14 @@ class DualModel:
         total = _summed_slope(grid, starts, slopes, curvs, ends, float(d @ self.n))
         return _first_zero(grid, total, float(t_end))
 
+    def slope_bound(self, d: np.ndarray, traces: Mapping[str, DualTrace], t: np.ndarray
+                    ) -> np.ndarray:
+        """The summed slope along ``d`` at the points ``t``, each agent's taken at the end of
+        its trace beyond it (an upper bound there, exact where every trace reaches)."""
+        starts, slopes, curvs, ends = self._ray_pieces(d, traces)
+        return _summed_slope(np.asarray(t, dtype=float), starts, slopes, curvs, ends,
+                             float(d @ self.n))
+
     def _ray_pieces(self, d: np.ndarray, traces: Mapping[str, DualTrace]
                     ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray], list[float]]:
         """Per agent: segment starts, slopes at them and curvatures along ``d``, trace end."""

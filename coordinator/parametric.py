@@ -373,13 +373,13 @@ class ParametricCoordinator:
         t_bound = self.model.maximizer_bound(d, traces, t_end)
         short = [name for name in self.names
                  if traces[name].t_reached < t_bound and kinks[name] < budget]
-        ends = {name: traces[name].slope(d[rows[name]], t_end) for name in self.names}
-        dn = float(d @ self.n)
+        # The others' slopes from where each short trace ends: all agents' bounds summed
+        # there at once, less the agent's own slope.
+        starts = np.array([traces[name].t_reached for name in short])
+        summed = self.model.slope_bound(d, traces, starts)
         args = {}
-        for name in short:
-            start = traces[name].t_reached
-            rest = sum(traces[o].slope(d[rows[o]], start) if traces[o].t_reached >= start
-                       else ends[o] for o in self.names if o != name) - dn
+        for name, start, total in zip(short, starts, summed, strict=True):
+            rest = float(total) - traces[name].slope(d[rows[name]], float(start))
             chunk = min(max(kinks[name], s.first_trace_changes), budget - kinks[name])
             args[name] = (d[rows[name]], t_bound, None, chunk, rest, True)
         counters.coordinator_time_s += time.perf_counter() - t0
