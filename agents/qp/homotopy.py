@@ -119,16 +119,19 @@ class _Projection:
     p: np.ndarray
     q: np.ndarray
     cpc: float
+    Cp: np.ndarray
+    Mp: np.ndarray
     dependent: bool
 
-    def rank_one(self, qp: LocalQP) -> np.ndarray:
+    def rank_one(self) -> np.ndarray:
         """``M p / sqrt(c'p)``: the rank-one change of the dual Hessian."""
-        return (qp.Mm @ self.p) / np.sqrt(self.cpc)
+        return self.Mp / np.sqrt(self.cpc)
 
 
 def _project(qp: LocalQP, kkt: ActiveSetFactor, row: int) -> _Projection:
-    p, q, cpc = kkt.projection_full(row)
-    return _Projection(p, q, cpc, cpc <= _DEPENDENCE_TOL * float(qp.row_sq[row]) / qp.h_diag_max)
+    proj = kkt.projection_full(row)
+    return _Projection(proj.p, proj.q, proj.cpc, proj.Cp, proj.Mp,
+                       proj.cpc <= _DEPENDENCE_TOL * float(qp.row_sq[row]) / qp.h_diag_max)
 
 
 def follow(
@@ -199,15 +202,15 @@ def follow(
     in_active = np.zeros(n_rows, dtype=bool)
     in_active[kkt.active] = True
     Cx = qp.rows_times(x)
-    direction: tuple[np.ndarray, np.ndarray] | None = None
+    direction: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
     refreshed = True
     step = slope = curvature = 0.0
     while True:
         if direction is None:
             dx, dmu = kkt.solve(dg, kkt.active_values(dbl, dbu))
+            Cdx, Mdx, _Hdx = qp.images(dx)
         else:
-            dx, dmu = direction
-        Cdx = qp.rows_times(dx)
+            dx, dmu, Cdx, Mdx = direction
         if record:
             if segments and not refreshed and not rays.moving_bounds:
                 # Along the last segment the point moved by ``step dx``: the coupling image
@@ -218,9 +221,8 @@ def follow(
             else:
                 coupling0 = qp.Mm @ x
                 value0 = float(0.5 * x @ (qp.Hm @ x) + (g0 + t * dg) @ x)
-            rate = qp.Mm @ dx
             slope, curvature = float(dg @ x), float(dg @ dx)
-            segments.append(PathSegment(t, t_end, coupling0, rate, value0, updates,
+            segments.append(PathSegment(t, t_end, coupling0, Mdx, value0, updates,
                                         kkt.active.copy(), kkt.upper.copy()))
             updates = []
         stop = max_changes is not None and kinks >= max_changes
@@ -268,19 +270,18 @@ def follow(
             mu = mu_bp
             mu[row] = 0.0
             Cx = Cx + step * Cdx
-            # The new direction from the old one and the projection of the changed row.
+            # The new direction (and its images) from the old one and the projection of
+            # the changed row.
             if joins:
                 rate = (rays.dbu[row] if upper else rays.dbl[row]) - Cdx[row]
                 alpha = rate / proj.cpc
-                dx = dx + alpha * proj.p
                 dmu = dmu + alpha * proj.q
                 dmu[row] = -alpha
             else:
-                left = dmu[row]
-                dx = dx + left * proj.p
-                dmu = dmu + left * proj.q
+                alpha = dmu[row]
+                dmu = dmu + alpha * proj.q
                 dmu[row] = 0.0
-            direction = (dx, dmu)
+            direction = (dx + alpha * proj.p, dmu, Cdx + alpha * proj.Cp, Mdx + alpha * proj.Mp)
         if not np.all(np.isfinite(x)):
             raise HomotopyError("non-finite point after an active-set change")
 
@@ -377,12 +378,12 @@ def _change(kkt: ActiveSetFactor, mu: np.ndarray, row: int, joins: bool, upper: 
         proj = _project(qp, kkt, row)
         if proj.dependent:
             return None, None
-        return (-1.0, proj.rank_one(qp)), proj
+        return (-1.0, proj.rank_one()), proj
     proj = _project(qp, kkt, row)
     if not proj.dependent:
         try:
             kkt.join(row, upper)
-            return (1.0, proj.rank_one(qp)), proj
+            return (1.0, proj.rank_one()), proj
         except SingularActiveSetError:
             pass
     # Dependent row: exchange it against the active row whose multiplier reaches zero

@@ -23,6 +23,8 @@ active set is a refactorization, not an update. Solves are linear in
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.linalg import lapack
@@ -30,7 +32,7 @@ from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from agents.qp.local_qp import LocalQP, SingularActiveSetError
 
-__all__ = ["ReducedKKT"]
+__all__ = ["ActiveSetFactor", "ReducedKKT", "RowProjection"]
 
 #: Relative pivot of the banded LU below which the active rows count as dependent.
 _SINGULAR_PIVOT = 1e-12
@@ -219,6 +221,28 @@ class ReducedKKT:
 
 
 _FIX, _VAR, _ROW, _DROP = 0, 1, 2, 3
+
+
+class RowProjection(NamedTuple):
+    """Projection of one stacked row ``c`` on the null space of the active rows.
+
+    Attributes
+    ----------
+    p : ndarray
+        ``P c`` (``H p + C_W' q = c``, ``C_W p = 0``).
+    q : ndarray
+        Stacked multipliers that make up the rest of ``c``.
+    cpc : float
+        ``c' p`` (zero exactly when the row depends on the active rows).
+    Cp, Mp : ndarray
+        Images of ``p`` under the stacked rows and the coupling rows.
+    """
+
+    p: np.ndarray
+    q: np.ndarray
+    cpc: float
+    Cp: np.ndarray
+    Mp: np.ndarray
 
 
 class ActiveSetFactor:
@@ -509,15 +533,16 @@ class ActiveSetFactor:
 
     def projection(self, row: int) -> tuple[np.ndarray, float]:
         """``p = P c`` of stacked ``row`` for the current active set, and ``c' P c``."""
-        p, _q, cpc = self.projection_full(row)
-        return p, cpc
+        proj = self.projection_full(row)
+        return proj.p, proj.cpc
 
-    def projection_full(self, row: int) -> tuple[np.ndarray, np.ndarray, float]:
-        """``(p, q, c'p)`` with ``H p + C_W' q = c`` and ``C_W p = 0`` (``q`` stacked).
+    def projection_full(self, row: int) -> RowProjection:
+        """``p`` and ``q`` with ``H p + C_W' q = c`` and ``C_W p = 0`` (``q`` stacked),
+        ``c'p`` and the images ``C p`` and ``M p``.
 
         ``p`` is ``P c``; ``q`` are the multipliers that make up the rest of ``c``. They
-        move the direction of a homotopy across a change of the active set without
-        a new solve.
+        move the direction of a homotopy (and its images) across a change of the active
+        set without a new solve.
         """
         try:
             return self._projection(row)
@@ -525,7 +550,7 @@ class ActiveSetFactor:
             self._rebase(self.active, self.upper)
             return self._projection(row)
 
-    def _projection(self, row: int) -> tuple[np.ndarray, np.ndarray, float]:
+    def _projection(self, row: int) -> RowProjection:
         qp, n = self.qp, self.qp.n
         a = _stacked_row(qp, row)
         r0, s = self._rhs(a, np.zeros(qp.G.shape[0]), None)
@@ -533,11 +558,12 @@ class ActiveSetFactor:
         p = np.zeros(n)
         nu = self._assemble(z, y, p)
         p[self._fixed] = 0.0
+        Cp, Mp, Hp = qp.images(p)
         q = np.zeros(qp.n_rows)
         q[n:] = nu
         fixed = self.active[self._bmask]
-        q[fixed] = (a - qp.Hm @ p - qp.GTm @ nu)[fixed]
-        return p, q, float(a @ p)
+        q[fixed] = (a - Hp - qp.GTm @ nu)[fixed]
+        return RowProjection(p, q, float(a @ p), Cp, Mp)
 
     def dependence(self, row: int) -> np.ndarray:
         """``alpha`` (stacked) with ``c_row = sum_k alpha_k c_k`` over the active rows (valid when

@@ -88,6 +88,7 @@ class LocalQP:
         self.Mm = self.M.toarray() if dense else self.M
         self.MTm = self.MT.toarray() if dense else self.MT
         self._MT_dense: np.ndarray | None = None
+        self._stack_operators()
         Gc = self.G.tocoo()
         self._G_coo = (Gc.row.astype(np.int64), Gc.col.astype(np.int64), Gc.data)
 
@@ -99,6 +100,19 @@ class LocalQP:
         self.Hm = self.H.toarray() if self.H.shape[0] <= DENSE_OPERATORS else self.H
         Hc = self.H.tocoo()
         self._H_coo = (Hc.row.astype(np.int64), Hc.col.astype(np.int64), Hc.data)
+        if hasattr(self, "M"):
+            self._stack_operators()
+
+    def _stack_operators(self) -> None:
+        # One product instead of several: a sparse product costs scipy about 6 us of
+        # dispatch before its few microseconds of work, and a homotopy makes several per
+        # kink with the same vector.
+        n = self.n
+        dense = n <= DENSE_OPERATORS
+        C = sp.vstack([sp.identity(n, format="csr"), self.G], format="csr")
+        images = sp.vstack([C, self.M, self.H], format="csr")
+        self.Cm = C.toarray() if dense else C
+        self._images = images.toarray() if dense else images
 
     def with_hessian(self, H: sp.spmatrix) -> LocalQP:
         """A copy sharing the constraints, with another Hessian."""
@@ -121,7 +135,13 @@ class LocalQP:
 
     def rows_times(self, x: np.ndarray) -> np.ndarray:
         """Stacked ``C x = [x; G x]``."""
-        return np.concatenate([x, self.Gm @ x])
+        return self.Cm @ x
+
+    def images(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(C x, M x, H x)`` from one product."""
+        out = self._images @ x
+        rows, t = self.n_rows, self.M.shape[0]
+        return out[:rows], out[rows : rows + t], out[rows + t :]
 
     def transpose_times(self, mu: np.ndarray) -> np.ndarray:
         """``C' mu`` for stacked multipliers ``mu``."""
