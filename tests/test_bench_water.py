@@ -56,9 +56,12 @@ def test_multipliers_shift_by_one_hour():
     layout = MpcBuilder(net, auto_partition(net, 2), horizon=4).layout
     n_int = layout.interactions.size
     lam = np.arange(4 * n_int, dtype=float)
+    grid = lam.reshape(4, n_int)
     shifted = shift_multipliers(lam, layout).reshape(4, n_int)
-    np.testing.assert_array_equal(shifted[:3], lam.reshape(4, n_int)[1:])
-    np.testing.assert_array_equal(shifted[3], lam.reshape(4, n_int)[3])
+    np.testing.assert_array_equal(shifted[:2], grid[1:3])
+    # The last hour's multipliers stay last; the new last-but-one hour repeats the old one.
+    np.testing.assert_array_equal(shifted[2], grid[2])
+    np.testing.assert_array_equal(shifted[3], grid[3])
 
 
 @pytest.mark.parametrize(("network", "horizon", "steps"), [("medium", 6, 3), ("barcelona", 4, 2)])

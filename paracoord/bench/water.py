@@ -11,7 +11,8 @@ same QP as well:
   same step), warm-started from the previous step's multipliers;
 - ``admm``: ADMM consensus at ``--tol`` (cold start: ADMM has no warm start);
 - ``parametric``: parametric coordination (exact), warm-started from the
-  previous step's multipliers shifted by one hour.
+  previous step's multipliers shifted by one hour (the last hour's kept last,
+  see :func:`shift_multipliers`).
 
 Times per method and step:
 
@@ -135,17 +136,26 @@ class WaterBenchConfig:
 
 
 def shift_multipliers(lam: np.ndarray, layout: MpcLayout) -> np.ndarray:
-    """Coupling multipliers of one MPC step moved one hour ahead (last hour repeated).
+    """Coupling multipliers of one MPC step moved one hour ahead, the last hour kept last.
 
     Coupling row ``t * n_int + i`` is interaction flow ``i`` at step ``t``
     (:class:`plants.water.MpcLayout`), so the warm start of the next step is
-    ``lam[t + 1]`` at ``t`` and the last hour is kept.
+    ``lam[t + 1]`` at ``t``, except at the end: the last hour's multipliers carry the
+    end of the horizon (they differ from the hours before), so they stay on the new
+    last hour, and the new last-but-one hour, an inner hour now, repeats the previous
+    last-but-one. Measured on the Barcelona-size 24 h loop (10 steps, the nine warm
+    ones): 10,503 active-set changes, 14.9 rounds and 7.57 effective iterations per
+    warm step, against 12,362, 16.4 and 8.21 with the last hour repeated (10 h, 8
+    steps: 13.0 against 13.4 rounds).
     """
     n_int = layout.interactions.shape[0]
     if n_int == 0 or lam.size != layout.horizon * n_int:
         return np.asarray(lam, dtype=float).copy()
     grid = np.asarray(lam, dtype=float).reshape(layout.horizon, n_int)
-    return np.vstack([grid[1:], grid[-1:]]).ravel()
+    last = layout.horizon - 1
+    if last == 0:
+        return grid.ravel().copy()
+    return np.vstack([grid[1:last], grid[last - 1 : last], grid[last:]]).ravel()
 
 
 class TimedTransport(AgentTransport):
@@ -607,7 +617,8 @@ def run_water_bench(cfg: WaterBenchConfig) -> tuple[dict[str, Any], dict[str, An
                 "parametric: share of agent answers that needed no change of the active set"),
             "lbfgs": f"stopped at max flow error < {FLOW_TOL} m3/h (report criterion)",
             "admm": f"stopped at scaled residuals <= {cfg.tol} or {cfg.admm_max_iterations} rounds",
-            "warm_start": "parametric and lbfgs: previous step's multipliers shifted by one hour",
+            "warm_start": "parametric and lbfgs: previous step's multipliers shifted by one "
+                          "hour, the last hour's kept last",
         },
     }
     raw = {
