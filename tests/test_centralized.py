@@ -152,3 +152,14 @@ def test_result_json_is_serializable() -> None:
     out = solve_centralized(tiny_problem()).to_json()
     assert out["method"] == "centralized" and out["status"] == "optimal"
     assert out["lambda"] == pytest.approx([-1.6], abs=1e-6)
+
+
+def test_piqp_tolerance_sets_every_stopping_tolerance() -> None:
+    import piqp
+
+    from agents.qp.piqp_settings import set_piqp_tolerance
+
+    settings = piqp.SparseSolver().settings
+    set_piqp_tolerance(settings, 3e-11)
+    assert [settings.eps_abs, settings.eps_rel, settings.eps_duality_gap_abs,
+            settings.eps_duality_gap_rel] == [3e-11] * 4

@@ -39,6 +39,7 @@ from agents.qp.homotopy import (
 )
 from agents.qp.kkt import ActiveSetFactor, _stacked_row
 from agents.qp.local_qp import LocalQP, SingularActiveSetError
+from agents.qp.piqp_settings import set_piqp_tolerance
 
 __all__ = ["PathSolver", "PathStats"]
 
@@ -370,8 +371,7 @@ class PathSolver:
 
     def _ipm_solve(self, tol: float) -> Any:
         """Solve with the interior-point solver at tolerance ``tol``; PIQP's status."""
-        for attr in ("eps_abs", "eps_rel", "eps_duality_gap_abs", "eps_duality_gap_rel"):
-            setattr(self._ipm.settings, attr, tol)
+        set_piqp_tolerance(self._ipm.settings, tol)
         return self._ipm.solve()
 
     def _independent(self, base: np.ndarray, cand: np.ndarray, upper: np.ndarray

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from agents.qp.piqp_settings import set_piqp_tolerance
 from coordinator.result import SolveResult
 from protocol.problem import CoupledProblem
 
@@ -265,10 +266,7 @@ def _solve_piqp(qp: StackedQP, tol: float, max_iter: int) -> _Raw:
 
     solver = piqp.SparseSolver()
     s = solver.settings
-    s.eps_abs = tol
-    s.eps_rel = tol
-    s.eps_duality_gap_abs = tol
-    s.eps_duality_gap_rel = tol
+    set_piqp_tolerance(s, tol)
     s.check_duality_gap = True
     s.max_iter = max_iter
     s.verbose = False
@@ -476,8 +474,7 @@ class WarmPIQP:
         if self._solver is None:
             solver = piqp.SparseSolver()
             st = solver.settings
-            for attr in ("eps_abs", "eps_rel", "eps_duality_gap_abs", "eps_duality_gap_rel"):
-                setattr(st, attr, self.tol)
+            set_piqp_tolerance(st, self.tol)
             st.verbose = False
             st.preconditioner_scale_cost = self.scale_cost
             solver.setup(qp.P, qp.q, qp.A_eq, qp.b_eq, qp.G, np.full(n_in, -np.inf), qp.h,
