@@ -213,7 +213,7 @@ class DualModel:
         self.useful_changes = 0
         for name in self.names:
             tr = traces[name]
-            j = int(np.searchsorted(tr.t, t, side="right") - 1)
+            j = tr.segment_at(t)
             h = t - tr.t[j]
             di = d[self.rows[name]]
             self.grad[name] = tr.coupling[j] + h * tr.rate[j]

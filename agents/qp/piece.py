@@ -132,10 +132,14 @@ class DualTrace:
             t_reached=more.t_reached,
         )
 
+    def segment_at(self, t: float) -> int:
+        """Index of the segment that contains ``t`` (the later one at a kink)."""
+        return int(np.searchsorted(self.t, t, side="right") - 1)
+
     def slope(self, d: np.ndarray, t: float) -> float:
         """Slope of the local dual along ``d`` at ``min(t, t_reached)``."""
         t = min(t, self.t_reached)
-        j = int(np.searchsorted(self.t, t, side="right") - 1)
+        j = self.segment_at(t)
         return float(self.coupling[j] @ d + (t - self.t[j]) * (self.rate[j] @ d))
 
 
