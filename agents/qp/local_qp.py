@@ -77,9 +77,9 @@ class LocalQP:
         self.is_eq = np.zeros(self.n_rows, dtype=bool)
         self.is_eq[n : n + self.p] = True
         self.is_eq[:n] = np.isfinite(lb) & (lb == ub)
-        self.set_hessian(H)
         self.M = sp.csr_matrix(M, dtype=float)
         self.MT = self.M.T.tocsr()
+        self.set_hessian(H)
         # Operators of the hot paths: dense for small problems, where the overhead of a
         # sparse product (about 10 us) is many times its work.
         dense = n <= DENSE_OPERATORS
@@ -88,7 +88,6 @@ class LocalQP:
         self.Mm = self.M.toarray() if dense else self.M
         self.MTm = self.MT.toarray() if dense else self.MT
         self._MT_dense: np.ndarray | None = None
-        self._stack_operators()
         Gc = self.G.tocoo()
         self._G_coo = (Gc.row.astype(np.int64), Gc.col.astype(np.int64), Gc.data)
 
@@ -100,8 +99,7 @@ class LocalQP:
         self.Hm = self.H.toarray() if self.H.shape[0] <= DENSE_OPERATORS else self.H
         Hc = self.H.tocoo()
         self._H_coo = (Hc.row.astype(np.int64), Hc.col.astype(np.int64), Hc.data)
-        if hasattr(self, "M"):
-            self._stack_operators()
+        self._stack_operators()
 
     def _stack_operators(self) -> None:
         # One product instead of several: a sparse product costs scipy about 6 us of
