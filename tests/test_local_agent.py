@@ -11,7 +11,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 
 from agents.qp.errors import AgentError
-from agents.qp.local_agent import LocalAgent
+from agents.qp.local_agent import AgentSettings, LocalAgent
 from agents.qp.reference_piece import build_piece
 from coordinator.baselines.centralized import solve_centralized
 from plants.random_qp import random_problem
@@ -280,8 +280,9 @@ def test_a_shifted_update_keeps_the_new_last_stage_bounds_and_is_exact():
     after = builder.build(x0=net.initial_volumes() * 0.95, start_hour=1)
     rng = np.random.default_rng(1)
     kept = 0
+    unlimited = AgentSettings(shifted_start_kinks=None)
     for sub, new in zip(first.subproblems, after.subproblems, strict=True):
-        agent = LocalAgent(sub)
+        agent = LocalAgent(sub, unlimited)
         lam = rng.normal(scale=1e-3, size=agent.rows.size)
         agent.piece(lam)
         before = agent._solver.state.kkt.active
@@ -302,6 +303,58 @@ def test_a_shifted_update_keeps_the_new_last_stage_bounds_and_is_exact():
         assert piece.value == pytest.approx(value, rel=1e-8, abs=1e-8)
         np.testing.assert_allclose(piece.gradient, grad, atol=1e-6 * (1 + np.abs(grad).max()))
     assert kept > 0
+
+
+@pytest.mark.parametrize("budget", [0, 3])
+def test_a_shifted_start_far_from_the_optimum_gives_way_to_an_interior_point_proposal(budget):
+    # The shifted plan's active set needs many changes at this size (6 stages, the
+    # demand one hour on): past the budget the agent asks for a proposal instead, and the
+    # answer is exact all the same; with no budget it follows the shifted set.
+    horizon = 6
+    net = medium_network(0)
+    builder = MpcBuilder(net, auto_partition(net, 2), horizon=horizon)
+    first = builder.build()
+    after = builder.build(x0=net.initial_volumes() * 0.5, start_hour=3)
+    rng = np.random.default_rng(3)
+    for sub, new in zip(first.subproblems, after.subproblems, strict=True):
+        shift = stage_shift(sub.n_vars, sub.n_eq, sub.n_ineq, horizon)
+        lam = rng.normal(scale=1e-3, size=sub.touched_rows().size)
+        changes = {}
+        for limit in (budget, None):
+            agent = LocalAgent(sub, AgentSettings(shifted_start_kinks=limit))
+            agent.piece(lam)
+            proposals = agent.stats["interior_point"]
+            agent.update_vectors(f=new.f, b=new.b, beq=new.beq, lb=new.lb, ub=new.ub,
+                                 shift=shift)
+            piece = agent.piece(lam)
+            changes[limit] = piece.changes
+            value, grad, _x = _local_dual(new, agent.rows, lam)
+            assert piece.value == pytest.approx(value, rel=1e-8, abs=1e-8)
+            np.testing.assert_allclose(piece.gradient, grad,
+                                       atol=1e-6 * (1 + np.abs(grad).max()))
+            if limit is None:
+                assert agent.stats["interior_point"] == proposals
+                assert agent.stats["over_budget"] == 0
+            else:
+                assert agent.stats["interior_point"] == proposals + 1
+                assert agent.stats["over_budget"] == 1
+        assert changes[None] > budget + 1
+
+
+def test_a_shifted_set_that_is_optimal_as_it_stands_needs_no_proposal():
+    horizon = 6
+    net = medium_network(0)
+    builder = MpcBuilder(net, auto_partition(net, 2), horizon=horizon)
+    sub = builder.build().subproblems[0]
+    agent = LocalAgent(sub, AgentSettings(shifted_start_kinks=0))
+    lam = np.zeros(agent.rows.size)
+    agent.piece(lam)
+    proposals = agent.stats["interior_point"]
+    # The same problem and the identity as shift: the suggested set is the optimal one.
+    agent.update_vectors(f=sub.f, shift=np.arange(agent._solver.qp.n_rows))
+    assert agent.piece(lam).changes == 0
+    assert agent.stats["interior_point"] == proposals
+    assert agent.stats["over_budget"] == 0
 
 
 def test_singular_hessian_is_regularized_and_reported():

@@ -16,7 +16,8 @@ The agent is pure numerics (no I/O): transports call its methods.
 The local QP is solved by following its optimal active set
 (:class:`~agents.qp.path_solver.PathSolver`): a request is a homotopy from the
 last answer, and an interior-point proposal is used only when there is no
-active set yet or a homotopy fails.
+active set yet, a homotopy fails, or a new MPC step's shifted active set is not
+optimal as it stands (``AgentSettings.shifted_start_kinks``).
 
 Positive semidefinite Hessians
 ------------------------------
@@ -65,14 +66,19 @@ class AgentSettings:
     max_trace_changes : int
         Active-set changes one ray may cross before the agent stops it there
         (the coordinator then searches the shorter ray).
+    shifted_start_kinks : int or None
+        Kinks the homotopy from a shifted plan's active set (``update_vectors`` with
+        ``shift``) may take before the agent drops it for an interior-point proposal;
+        ``None``: no limit, ``0``: the shifted set only if it is optimal as it stands.
     """
 
     prox_eps: float = 1e-2
     pd_tol: float = 1e-10
     verify_tol: float = 1e-9
-    ipm_tol: float = 1e-7
+    ipm_tol: float = 1e-8
     max_borders: int = 24
     max_trace_changes: int = 400
+    shifted_start_kinks: int | None = 0
 
 
 def _diagonal_scale(H: sp.spmatrix) -> float:
@@ -414,7 +420,11 @@ class LocalAgent:
         or ``-1`` for a row without one: the previous active set moved by it is
         tried first (a variable without a predecessor keeping its bound activity,
         as it keeps its value in the shifted plan), then the same without that, and
-        the last one (unmoved) if both fail.
+        the last one (unmoved) if both fail. A shifted set whose homotopy would take
+        more than ``settings.shifted_start_kinks`` kinks gives way to an
+        interior-point proposal (by default any shifted set that is not optimal as it
+        stands: on the Barcelona-size 24 h network every agent's shifted set needed 15
+        to 166 changes, and a proposal plus its few changes cost a quarter of that).
 
         Raises
         ------
@@ -482,7 +492,7 @@ class LocalAgent:
             now = (was[src] & keep) | qp.is_eq
             active = np.flatnonzero(now)
             guesses.append((active, (side[src] & keep)[active] | qp.is_eq[active]))
-        self._solver.suggest(*guesses[0], guesses[1])
+        self._solver.suggest(*guesses[0], guesses[1], budget=self.settings.shifted_start_kinks)
 
     @property
     def proximal_weight(self) -> float:

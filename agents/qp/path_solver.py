@@ -11,9 +11,10 @@ Every new request is a homotopy from there (:mod:`agents.qp.homotopy`):
 * a ray ``g + t dg`` (the coordinator's Newton direction): the homotopy is
   recorded segment by segment.
 
-Only when there is no active set yet, or a homotopy fails (degenerate
-cycling, dependent rows with no exchange), an interior-point solve (PIQP at a
-loose tolerance) proposes an active set, and the homotopy from that proposal
+Only when there is no active set yet, a homotopy fails (degenerate cycling,
+dependent rows with no exchange), or a suggested set is farther from the target
+than its budget of kinks, an interior-point solve (PIQP at a loose tolerance)
+proposes an active set, and the homotopy from that proposal
 certifies and corrects it. Exactness comes from the active set (its KKT point
 is primal feasible and has correctly signed multipliers, checked within
 ``verify_tol``), never from a solver tolerance.
@@ -52,6 +53,7 @@ class PathStats:
     served: int = 0
     changes: int = 0
     interior_point: int = 0
+    over_budget: int = 0
     homotopy_s: float = 0.0
     interior_point_s: float = 0.0
     hessian_s: float = 0.0
@@ -60,7 +62,8 @@ class PathStats:
 
     def as_dict(self) -> dict[str, float | int]:
         return {"requests": self.requests, "served": self.served, "changes": self.changes,
-                "interior_point": self.interior_point, "homotopy_s": self.homotopy_s,
+                "interior_point": self.interior_point,
+                "over_budget": self.over_budget, "homotopy_s": self.homotopy_s,
                 "interior_point_s": self.interior_point_s, "hessian_s": self.hessian_s,
                 "hessians": self.hessians}
 
@@ -83,7 +86,7 @@ class PathSolver:
     """
 
     def __init__(self, qp: LocalQP, name: str, verify_tol: float = 1e-9,
-                 ipm_tol: float = 1e-7, max_borders: int = 24) -> None:
+                 ipm_tol: float = 1e-8, max_borders: int = 24) -> None:
         self.qp = qp
         self.name = name
         self.verify_tol = verify_tol
@@ -96,6 +99,7 @@ class PathSolver:
         self.stats = PathStats()
         self._ipm = None
         self._guesses: list[tuple[np.ndarray, np.ndarray]] = []
+        self._guess_budget: int | None = None
 
     # -- data ------------------------------------------------------------------------------
 
@@ -106,12 +110,19 @@ class PathSolver:
         self.g = None  # the state is no longer known optimal
 
     def suggest(self, active: np.ndarray, upper: np.ndarray,
-                *alternatives: tuple[np.ndarray, np.ndarray]) -> None:
+                *alternatives: tuple[np.ndarray, np.ndarray], budget: int | None = None
+                ) -> None:
         """Active sets to try first at the next :meth:`move` (e.g. a shifted plan), in order:
         ``(active, upper)``, then each of ``alternatives`` when the ones before are
-        dependent or their homotopy fails."""
+        dependent or their homotopy fails.
+
+        With ``budget``, a suggested set's homotopy that has not reached the target
+        after ``budget`` kinks is abandoned for an interior-point proposal (a guess that
+        far from the optimum costs more to follow than a proposal costs to make).
+        """
         self._guesses = [(np.asarray(a, dtype=np.int64), np.asarray(u, dtype=bool))
                          for a, u in ((active, upper), *alternatives)]
+        self._guess_budget = budget
 
     # -- moves -----------------------------------------------------------------------------
 
@@ -152,23 +163,30 @@ class PathSolver:
             except (HomotopyError, SingularActiveSetError) as err:
                 self.stats.failures.append(f"ray: {err}")
         guesses, self._guesses = self._guesses, []
+        budget, self._guess_budget = self._guess_budget, None
+        spent = 0
         start = self._start_set(guesses)
         while start is not None:
             try:
-                return self._from(start, g)
+                return self._from(start, g, budget)
+            except _OverBudgetError as over:
+                # Far from the optimum: the interior-point proposal below.
+                spent = over.changes
+                self.stats.over_budget += 1
+                break
             except (HomotopyError, SingularActiveSetError) as err:
                 self.stats.failures.append(f"warm start: {err}")
             # The next suggested set, then the last optimal one (once).
             tried_last = self.state is not None and start is self.state.kkt
             start = self._start_set(guesses, last=not tried_last)
         try:
-            return self._from(self._interior_point(g), g) + 1
+            return spent + self._from(self._interior_point(g), g) + 1
         except (HomotopyError, SingularActiveSetError) as err:
             # A loose interior point can propose an active set whose homotopy meets
             # nearly dependent rows; a tight one lands next to the optimal face.
             self.stats.failures.append(f"interior-point start: {err}")
         try:
-            return self._from(self._interior_point(g, tol=1e-3 * self.ipm_tol), g) + 1
+            return spent + self._from(self._interior_point(g, tol=1e-3 * self.ipm_tol), g) + 1
         except (HomotopyError, SingularActiveSetError) as err:
             raise AgentError(self.name, "solver",
                              f"no optimal active set found (tight interior point: {err})"
@@ -188,8 +206,9 @@ class PathSolver:
             return self.state.kkt
         return None
 
-    def _from(self, kkt: ActiveSetFactor, g: np.ndarray) -> int:
-        """Warm start from ``kkt``'s active set: artificial problem, then homotopy to the target."""
+    def _from(self, kkt: ActiveSetFactor, g: np.ndarray, budget: int | None = None) -> int:
+        """Warm start from ``kkt``'s active set: artificial problem, then homotopy to the
+        target (abandoned with :class:`_OverBudgetError` after ``budget`` kinks)."""
         state, g_a, bl_a, bu_a, optimal = warm_start_data(kkt, g, self.bl, self.bu,
                                                           self.verify_tol)
         if optimal:
@@ -200,7 +219,10 @@ class PathSolver:
         fin_l, fin_u = np.isfinite(self.bl), np.isfinite(self.bu)
         dbl[fin_l] = self.bl[fin_l] - bl_a[fin_l]
         dbu[fin_u] = self.bu[fin_u] - bu_a[fin_u]
-        state, _segments, _t, changes = follow(state, g_a, g - g_a, bl_a, dbl, bu_a, dbu, 1.0)
+        state, _segments, t, changes = follow(state, g_a, g - g_a, bl_a, dbl, bu_a, dbu, 1.0,
+                                              max_changes=budget)
+        if t < 1.0:
+            raise _OverBudgetError(changes)
         self._accept(state, g)
         return max(1, changes)
 
@@ -393,6 +415,14 @@ class PathSolver:
                 except SingularActiveSetError:
                     continue
         return kkt
+
+
+class _OverBudgetError(Exception):
+    """A warm start's homotopy used up its budget of kinks (``changes`` made so far)."""
+
+    def __init__(self, changes: int) -> None:
+        super().__init__(f"over budget after {changes} changes")
+        self.changes = changes
 
 
 def _independent_rows(qp: LocalQP, rows: np.ndarray) -> np.ndarray:

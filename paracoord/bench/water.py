@@ -297,7 +297,7 @@ class _MethodTrace:
         if self.parallel_iterations and self.parallel_iterations != self.iterations:
             out["per_step"]["parallel_iterations"] = list(self.parallel_iterations)
         if self.agent_stats:
-            out["agent_cpu"] = dict(self.agent_stats)
+            out["agent_per_step"] = dict(self.agent_stats)
         if self.answer_times:
             out["agent_time_per_piece_ms"] = 1e3 * float(np.mean(self.answer_times))
         served = self.counts.get("served_from_region")
@@ -353,8 +353,10 @@ def _flows_or_nan(layout: MpcLayout, result: SolveResult) -> np.ndarray | None:
 #: Per-step counters of the parametric method, copied from ``SolveResult.info``.
 _PARAMETRIC_COUNTS = ("newton_steps", "extension_rounds", "agent_answers", "served_from_region",
                       "active_set_changes", "useful_changes", "coordinator_time_s")
-#: Agent CPU phases summed over the run (``LocalAgent.stats``).
-_AGENT_PHASES = ("homotopy_s", "interior_point_s", "hessian_s")
+#: Agent CPU phases and counts of interior-point proposals (all of them, and those made
+#: because a shifted plan's set was farther than its budget), summed over the agents
+#: (``LocalAgent.stats``), per step.
+_AGENT_PHASES = ("homotopy_s", "interior_point_s", "hessian_s", "interior_point", "over_budget")
 
 
 class _StepRunner:
@@ -381,7 +383,7 @@ class _StepRunner:
         self.step = 0
 
     def close(self) -> None:
-        """Stop the worker pools and collect the agents' CPU phases."""
+        """Stop the worker pools and collect the agents' CPU phases and proposals."""
         for method, transport in self.transports.items():
             totals: dict[str, float] = dict.fromkeys(_AGENT_PHASES, 0.0)
             for name in transport.names:
@@ -610,6 +612,12 @@ def run_water_bench(cfg: WaterBenchConfig) -> tuple[dict[str, Any], dict[str, An
             "distributed": (
                 "agents kept across steps: every step an in-place update of their vectors "
                 "(update time included in time_s), then the solve"),
+            "agent_per_step": (
+                "per MPC step, summed over the agents: CPU seconds of the homotopies, the "
+                "interior-point proposals and the dual Hessians; interior_point: proposals "
+                "made, over_budget: those made because the shifted plan's active set was more "
+                "than AgentSettings.shifted_start_kinks kinks from the optimum (default 0: "
+                "not optimal as it stood)"),
             "agent_time_per_piece_ms": (
                 "parametric: mean wall time of one agent answer (piece or ray), in this "
                 "process"),
