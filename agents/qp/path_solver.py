@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
+from scipy.sparse.csgraph import maximum_bipartite_matching
 
 from agents.qp.errors import AgentError
 from agents.qp.homotopy import (
@@ -375,7 +376,17 @@ class PathSolver:
         try:
             return ActiveSetFactor(qp, active, upper[active], self.max_borders)
         except SingularActiveSetError:
-            return self._independent(base, cand, upper)
+            pass
+        # Dependent proposals (EPANET ky12) mostly hold more active rows than their
+        # free variables can carry, a structural fact that a bipartite matching finds
+        # in a millisecond, where the greedy builder costs a solve per candidate.
+        freed = _structurally_independent(qp, active, weight)
+        if freed.size < active.size:
+            try:
+                return ActiveSetFactor(qp, freed, upper[freed], self.max_borders)
+            except SingularActiveSetError:
+                pass
+        return self._independent(base, cand, upper)
 
     def _new_ipm(self, g: np.ndarray, scale_cost: bool) -> Any:
         """A PIQP solver set up for the local QP at linear cost ``g``."""
@@ -423,6 +434,50 @@ class _OverBudgetError(Exception):
     def __init__(self, changes: int) -> None:
         super().__init__(f"over budget after {changes} changes")
         self.changes = changes
+
+
+def _structurally_independent(qp: LocalQP, active: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """``active`` with structurally independent rows: the active general rows must be
+    matched to distinct free variables (a bipartite matching); for each row left
+    unmatched, the weakest (by ``weight``) of the inequality bounds fixing one of its
+    variables leaves the set (or the row itself, when it is an inequality and it has
+    no such bound)."""
+    n = qp.n
+    fixed = np.zeros(n, dtype=bool)
+    fixed[active[active < n]] = True
+    rows = active[active >= n] - n
+    if rows.size == 0:
+        return active
+    pattern = qp.G[rows]
+    nonzero = pattern.data != 0.0
+    entry_row = np.repeat(np.arange(rows.size), np.diff(pattern.indptr))
+    drop: list[int] = []
+    dropped_rows = np.zeros(rows.size, dtype=bool)
+    for _round in range(8):
+        # Edges row -> free variable (stored entries are edges, so only those are kept).
+        edge = nonzero & ~fixed[pattern.indices] & ~dropped_rows[entry_row]
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(entry_row[edge],
+                                                            minlength=rows.size))])
+        graph = sp.csr_matrix((np.ones(int(edge.sum())), pattern.indices[edge], indptr),
+                              shape=pattern.shape)
+        match = maximum_bipartite_matching(graph, perm_type="column")
+        unmatched = np.flatnonzero((match < 0) & ~dropped_rows)
+        if unmatched.size == 0:
+            break
+        for k in unmatched.tolist():
+            lo, hi = pattern.indptr[k], pattern.indptr[k + 1]
+            cols = pattern.indices[lo:hi][nonzero[lo:hi]]
+            loose = cols[fixed[cols] & ~qp.is_eq[cols]]
+            if loose.size:
+                j = int(loose[np.argmin(weight[loose])])
+                fixed[j] = False
+                drop.append(j)
+            elif not qp.is_eq[n + rows[k]]:
+                dropped_rows[k] = True
+                drop.append(n + int(rows[k]))
+            else:
+                return active  # an equality without a way out: the greedy builder decides
+    return np.setdiff1d(active, np.asarray(drop, dtype=np.int64)) if drop else active
 
 
 def _independent_rows(qp: LocalQP, rows: np.ndarray) -> np.ndarray:
