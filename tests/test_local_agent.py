@@ -43,6 +43,22 @@ def _local_dual(sub: Subproblem, rows: np.ndarray, lam: np.ndarray,
     return float(sub.objective(x) + lam @ (M @ x)), M @ x, x
 
 
+def _assert_exact(piece, sub: Subproblem, rows: np.ndarray, lam: np.ndarray) -> None:
+    """The piece's value and gradient are the local dual's, by the independent solver."""
+    value, grad, _x = _local_dual(sub, rows, lam)
+    assert piece.value == pytest.approx(value, rel=1e-8, abs=1e-8)
+    np.testing.assert_allclose(piece.gradient, grad, atol=1e-6 * (1 + np.abs(grad).max()))
+
+
+def _two_mpc_steps(volume_scale: float, start_hour: int, horizon: int = 6
+                   ) -> tuple[CoupledProblem, CoupledProblem]:
+    """The medium network's MPC QP, and the one of a later step (new volumes and hour)."""
+    net = medium_network(0)
+    builder = MpcBuilder(net, auto_partition(net, 2), horizon=horizon)
+    return builder.build(), builder.build(x0=net.initial_volumes() * volume_scale,
+                                          start_hour=start_hour)
+
+
 @pytest.mark.parametrize("kind", DEGENERATE)
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_piece_is_the_local_dual_value_gradient_and_hessian(kind, seed):
@@ -274,10 +290,7 @@ def test_a_shifted_update_keeps_the_new_last_stage_bounds_and_is_exact():
     # Receding horizon: the new last stage has no predecessor; its variables keep their
     # values in the shifted plan, and the first suggested set keeps their bound activity.
     horizon = 6
-    net = medium_network(0)
-    builder = MpcBuilder(net, auto_partition(net, 2), horizon=horizon)
-    first = builder.build()
-    after = builder.build(x0=net.initial_volumes() * 0.95, start_hour=1)
+    first, after = _two_mpc_steps(0.95, 1, horizon)
     rng = np.random.default_rng(1)
     kept = 0
     unlimited = AgentSettings(shifted_start_kinks=None)
@@ -299,9 +312,7 @@ def test_a_shifted_update_keeps_the_new_last_stage_bounds_and_is_exact():
         proposals = agent.stats["interior_point"]
         piece = agent.piece(lam)
         assert agent.stats["interior_point"] == proposals
-        value, grad, _x = _local_dual(new, agent.rows, lam)
-        assert piece.value == pytest.approx(value, rel=1e-8, abs=1e-8)
-        np.testing.assert_allclose(piece.gradient, grad, atol=1e-6 * (1 + np.abs(grad).max()))
+        _assert_exact(piece, new, agent.rows, lam)
     assert kept > 0
 
 
@@ -311,10 +322,7 @@ def test_a_shifted_start_far_from_the_optimum_gives_way_to_an_interior_point_pro
     # demand one hour on): past the budget the agent asks for a proposal instead, and the
     # answer is exact all the same; with no budget it follows the shifted set.
     horizon = 6
-    net = medium_network(0)
-    builder = MpcBuilder(net, auto_partition(net, 2), horizon=horizon)
-    first = builder.build()
-    after = builder.build(x0=net.initial_volumes() * 0.5, start_hour=3)
+    first, after = _two_mpc_steps(0.5, 3, horizon)
     rng = np.random.default_rng(3)
     for sub, new in zip(first.subproblems, after.subproblems, strict=True):
         shift = stage_shift(sub.n_vars, sub.n_eq, sub.n_ineq, horizon)
@@ -328,10 +336,7 @@ def test_a_shifted_start_far_from_the_optimum_gives_way_to_an_interior_point_pro
                                  shift=shift)
             piece = agent.piece(lam)
             changes[limit] = piece.changes
-            value, grad, _x = _local_dual(new, agent.rows, lam)
-            assert piece.value == pytest.approx(value, rel=1e-8, abs=1e-8)
-            np.testing.assert_allclose(piece.gradient, grad,
-                                       atol=1e-6 * (1 + np.abs(grad).max()))
+            _assert_exact(piece, new, agent.rows, lam)
             if limit is None:
                 assert agent.stats["interior_point"] == proposals
                 assert agent.stats["over_budget"] == 0
@@ -342,10 +347,7 @@ def test_a_shifted_start_far_from_the_optimum_gives_way_to_an_interior_point_pro
 
 
 def test_a_shifted_set_that_is_optimal_as_it_stands_needs_no_proposal():
-    horizon = 6
-    net = medium_network(0)
-    builder = MpcBuilder(net, auto_partition(net, 2), horizon=horizon)
-    sub = builder.build().subproblems[0]
+    sub = _two_mpc_steps(1.0, 0)[0].subproblems[0]
     agent = LocalAgent(sub, AgentSettings(shifted_start_kinks=0))
     lam = np.zeros(agent.rows.size)
     agent.piece(lam)
