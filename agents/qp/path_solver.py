@@ -84,10 +84,13 @@ class PathSolver:
         Tolerance of the interior-point proposal.
     max_borders : int
         Borders before a refactorization (:class:`~agents.qp.kkt.ActiveSetFactor`).
+
+    The three have no defaults here: they come from
+    :class:`~agents.qp.local_agent.AgentSettings`, the one table of defaults.
     """
 
-    def __init__(self, qp: LocalQP, name: str, verify_tol: float = 1e-9,
-                 ipm_tol: float = 1e-8, max_borders: int = 24) -> None:
+    def __init__(self, qp: LocalQP, name: str, *, verify_tol: float, ipm_tol: float,
+                 max_borders: int) -> None:
         self.qp = qp
         self.name = name
         self.verify_tol = verify_tol
