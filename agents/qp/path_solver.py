@@ -218,6 +218,8 @@ class PathSolver:
         if optimal:
             self._accept(state, g)
             return 0
+        if budget == 0:
+            raise _OverBudgetError(0)  # without the homotopy's first direction solve
         dbl = np.zeros_like(bl_a)
         dbu = np.zeros_like(bu_a)
         fin_l, fin_u = np.isfinite(self.bl), np.isfinite(self.bu)

@@ -353,10 +353,10 @@ def _flows_or_nan(layout: MpcLayout, result: SolveResult) -> np.ndarray | None:
 #: Per-step counters of the parametric method, copied from ``SolveResult.info``.
 _PARAMETRIC_COUNTS = ("newton_steps", "extension_rounds", "agent_answers", "served_from_region",
                       "active_set_changes", "useful_changes", "coordinator_time_s")
-#: Agent CPU phases and counts of interior-point proposals (all of them, and those made
+#: Agents' CPU phases and counts of interior-point proposals (all of them, and those made
 #: because a shifted plan's set was farther than its budget), summed over the agents
 #: (``LocalAgent.stats``), per step.
-_AGENT_PHASES = ("homotopy_s", "interior_point_s", "hessian_s", "interior_point", "over_budget")
+_AGENT_STATS = ("homotopy_s", "interior_point_s", "hessian_s", "interior_point", "over_budget")
 
 
 class _StepRunner:
@@ -385,10 +385,10 @@ class _StepRunner:
     def close(self) -> None:
         """Stop the worker pools and collect the agents' CPU phases and proposals."""
         for method, transport in self.transports.items():
-            totals: dict[str, float] = dict.fromkeys(_AGENT_PHASES, 0.0)
+            totals: dict[str, float] = dict.fromkeys(_AGENT_STATS, 0.0)
             for name in transport.names:
                 stats = transport.agent(name).stats
-                for key in _AGENT_PHASES:
+                for key in _AGENT_STATS:
                     totals[key] += float(stats.get(key, 0.0))
             self.traces[method].agent_stats = {k: v / max(1, self.step)
                                                for k, v in totals.items()}
