@@ -32,6 +32,9 @@ from coordinator.dual_model import DualModel, newton_direction
 from coordinator.result import SolveResult
 from coordinator.transport import AgentTransport
 
+#: How far from 1 the last step may be and still count as the (undamped) Newton step.
+_NEWTON_STEP_TOL = 1e-6
+
 
 @dataclass(frozen=True)
 class ParametricSettings:
@@ -336,7 +339,10 @@ class ParametricCoordinator:
             self._count_solves(model.advance(d, t, traces), counters)
             counters.useful_changes += model.useful_changes
             self._commit = t
-            last_full_newton = t == 1.0
+            # Near the optimum the slope along the ray is at rounding level, so the exact
+            # line search puts t within rounding of 1 rather than at 1: a step that crossed
+            # no kink of any agent's piece is the Newton step of the exact quadratic.
+            last_full_newton = search.breakpoints == 0 and abs(t - 1.0) <= _NEWTON_STEP_TOL
             lam = lam + t * d
             self._last_step = t * d_norm
             full = t >= search.t_limit * (1 - 1e-12)

@@ -13,6 +13,7 @@ from protocol.bus import (
     InProcessBus,
     RemoteError,
     ReplyCache,
+    RequestCancelledError,
 )
 from tests.bus_helpers import unique
 
@@ -105,6 +106,71 @@ def test_slow_server_times_out(buses):
         client.request(key, b"slow", 0.3)
     assert time.monotonic() - t0 < 3.0
     release.set()
+
+
+def _held_server(server, client, key):
+    """A server that holds every request but pings until the returned event is set."""
+    release = threading.Event()
+
+    def handler(p):
+        if p != b"ping":
+            release.wait(10.0)
+        return p
+
+    _serve_ready(server, client, key, handler, workers=2)
+    return release
+
+
+def test_short_polls_return_nothing_then_the_reply(buses):
+    server, client = buses
+    key = f"paracoord/{unique()}/held"
+    release = _held_server(server, client, key)
+    pending = client.request_async(key, b"held", 10.0)
+    t0 = time.monotonic()
+    assert pending.poll(0.05) is None
+    assert pending.poll(0.0) is None
+    assert time.monotonic() - t0 < 2.0
+    release.set()
+    assert pending.result() == b"held"
+
+
+def test_cancel_ends_a_blocked_wait_at_once(buses):
+    server, client = buses
+    key = f"paracoord/{unique()}/held"
+    release = _held_server(server, client, key)
+    pending = client.request_async(key, b"held", 10.0)
+    timer = threading.Timer(0.2, pending.cancel)
+    timer.start()
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(RequestCancelledError):
+            pending.result()
+        assert time.monotonic() - t0 < 2.0  # not the request's 10 s
+        with pytest.raises(RequestCancelledError):
+            pending.poll(1.0)
+    finally:
+        timer.cancel()
+        release.set()
+
+
+def test_a_lost_server_ends_the_wait_of_a_request_with_retries(buses):
+    from coordinator.bus_transport import RetryPolicy, ServerLostError, request_with_retries
+
+    server, client = buses
+    key = f"paracoord/{unique()}/held"
+    release = _held_server(server, client, key)
+    start = time.monotonic()
+
+    def lost():
+        return "token gone" if time.monotonic() - start > 0.3 else None
+
+    try:
+        with pytest.raises(ServerLostError, match="token gone"):
+            request_with_retries(client, key, b"held", RetryPolicy(timeout_s=10.0, retries=2),
+                                 lost=lost)
+        assert time.monotonic() - start < 3.0  # not 3 attempts of 10 s
+    finally:
+        release.set()
 
 
 def test_handler_error_is_remote_error(buses):

@@ -12,6 +12,7 @@ from protocol.bus.base import (
     PendingReply,
     RemoteError,
     ReplyCache,
+    RequestCancelledError,
 )
 from protocol.bus.faults import FaultSettings, FaultyBus
 from protocol.bus.inprocess import InProcessBus, InProcessNetwork
@@ -28,4 +29,5 @@ __all__ = [
     "PendingReply",
     "RemoteError",
     "ReplyCache",
+    "RequestCancelledError",
 ]

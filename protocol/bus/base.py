@@ -48,6 +48,7 @@ __all__ = [
     "PendingReply",
     "RemoteError",
     "ReplyCache",
+    "RequestCancelledError",
     "WorkerPool",
 ]
 
@@ -68,6 +69,10 @@ class BusTimeoutError(BusError):
 
 class RemoteError(BusError):
     """The server's handler raised instead of replying."""
+
+
+class RequestCancelledError(BusTimeoutError):
+    """The wait for a reply was ended by :meth:`PendingReply.cancel` (e.g. its server is gone)."""
 
 
 class Declaration:
@@ -138,6 +143,8 @@ class DeclarationTracker:
 class PendingReply(ABC):
     """A request in flight."""
 
+    _cancelled = False
+
     @abstractmethod
     def poll(self, timeout: float) -> bytes | None:
         """Wait at most ``timeout`` seconds for the reply; ``None`` if it has not come yet.
@@ -161,9 +168,25 @@ class PendingReply(ABC):
             If the server's handler failed.
         """
         while True:
-            reply = self.poll(0.2)
+            reply = self.poll(_RESULT_POLL_S)
             if reply is not None:
                 return reply
+
+    def cancel(self) -> None:
+        """Stop waiting: a wait in progress or to come raises :class:`RequestCancelledError`.
+
+        Called from another thread (e.g. when the server's liveliness token
+        vanished). A reply that arrives afterwards is ignored.
+        """
+        self._cancelled = True
+
+    def _raise_if_cancelled(self, key: str) -> None:
+        if self._cancelled:
+            raise RequestCancelledError(f"the wait for a reply from {key!r} was cancelled")
+
+
+#: How often :meth:`PendingReply.result` looks at a cancel while it waits by polling.
+_RESULT_POLL_S = 0.05
 
 
 class FuturePending(PendingReply):
@@ -175,6 +198,7 @@ class FuturePending(PendingReply):
         self._key = key
 
     def poll(self, timeout: float) -> bytes | None:
+        self._raise_if_cancelled(self._key)
         remaining = self._deadline - time.monotonic()
         if remaining <= 0:
             if self._future.done():

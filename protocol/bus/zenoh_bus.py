@@ -7,9 +7,13 @@ Rules kept here (see the Zenoh pitfalls in the design notes):
 * every :class:`zenoh.Query` is dropped after its reply (``with query:``),
   also when the handler fails or the bus closes with queries still queued;
 * handlers run on the bus's own worker threads, never on Zenoh's threads;
+* a requester reads its replies from a Zenoh FIFO channel itself (a Python
+  callback on a Zenoh thread costs a GIL hand-off; a ring channel loses the
+  replies still queued when the query ends);
 * multicast scouting is off unless asked for, endpoints are explicit;
-* waits are Python-level (interruptible by Ctrl-C), with a deadline of our own
-  on top of Zenoh's query timeout.
+* waits are interruptible by Ctrl-C (zenoh-python checks signals while a
+  channel blocks), with a deadline of our own on top of Zenoh's query timeout,
+  and end at once on :meth:`PendingReply.cancel` (a cancellation token).
 
 Command-line flags follow the zenoh-python examples: ``--mode``,
 ``--connect``, ``--listen``, ``--config``, ``--no-multicast-scouting`` (plus
@@ -22,12 +26,12 @@ import argparse
 import contextlib
 import json
 import logging
-import queue
+import math
 import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NoReturn
 
 from protocol.bus.base import (
     AliveCallback,
@@ -54,6 +58,10 @@ log = logging.getLogger("paracoord.bus.zenoh")
 _ERR_PREFIX = b"paracoord-remote-error: "
 #: Extra seconds our own deadline waits beyond Zenoh's query timeout.
 _GRACE_S = 2.0
+#: Replies of one query held until read (more than one only for a wildcard or an error).
+_REPLY_CAPACITY = 64
+#: Step of a wait shorter than the request's deadline (a full wait blocks instead).
+_SHORT_POLL_S = 0.001
 
 
 @dataclass
@@ -170,52 +178,76 @@ def _qos_options(zenoh: Any, qos: QoS | None) -> dict[str, Any]:
 
 
 class _ZenohPending(PendingReply):
-    def __init__(self, key: str, timeout: float) -> None:
+    """A query in flight, its replies read from a Zenoh channel.
+
+    Why a channel and not a callback: a Python callback runs on one of Zenoh's
+    threads, which must take the GIL and then hand the reply to the waiting
+    thread; the waiting thread reading the channel itself (the GIL released
+    while it blocks, Ctrl-C still checked by zenoh-python) took the median
+    round trip on loopback from 0.86-1.45 ms to 0.49-0.64 ms in alternating
+    runs of ``paracoord bench bus --skip-solve``.
+    """
+
+    def __init__(self, key: str, timeout: float, replies: Any, token: Any, closed: type) -> None:
         self.key = key
         self.timeout = timeout
         self.deadline = time.monotonic() + timeout + _GRACE_S
-        self.replies: queue.Queue = queue.Queue()
+        self.replies = replies
+        self.token = token
+        self._closed_error = closed
         self.errors: list[bytes] = []
 
-    # Called on Zenoh's callback threads: copy out what we need, nothing else.
-    def on_reply(self, reply: Any) -> None:
+    def cancel(self) -> None:
+        super().cancel()
+        with contextlib.suppress(Exception):
+            self.token.cancel()  # ends a blocked recv: the channel closes
+
+    def result(self) -> bytes:
+        reply = self.poll(math.inf)
+        assert reply is not None  # an unbounded poll returns a reply or raises
+        return reply
+
+    def poll(self, timeout: float) -> bytes | None:
+        end = time.monotonic() + max(0.0, timeout)
+        while True:
+            self._raise_if_cancelled(self.key)
+            now = time.monotonic()
+            if now >= self.deadline:
+                raise BusTimeoutError(f"no reply from {self.key!r} within {self.timeout:g} s")
+            try:
+                # Zenoh's query timeout (before our deadline) closes the channel, so a
+                # blocking recv ends; a shorter wait looks at the channel every millisecond.
+                reply = self.replies.recv() if end >= self.deadline else self.replies.try_recv()
+            except self._closed_error:
+                self._raise_if_cancelled(self.key)
+                self._finished()
+            if reply is None:
+                if now >= end:
+                    return None
+                time.sleep(min(_SHORT_POLL_S, max(0.0, end - now)))
+                continue
+            data = self._ok_payload(reply)
+            if data is not None:
+                return data
+
+    def _ok_payload(self, reply: Any) -> bytes | None:
         try:
             ok = reply.ok
             if ok is not None:
-                self.replies.put(("ok", ok.payload.to_bytes()))
-            else:
-                err = reply.err
-                self.replies.put(("err", err.payload.to_bytes() if err is not None else b""))
+                return ok.payload.to_bytes()
+            err = reply.err
+            self.errors.append(err.payload.to_bytes() if err is not None else b"")
         except Exception as exc:
-            self.replies.put(("err", str(exc).encode()))
+            self.errors.append(str(exc).encode())
+        return None
 
-    def on_done(self) -> None:
-        self.replies.put(("done", b""))
-
-    def poll(self, timeout: float) -> bytes | None:
-        end = min(self.deadline, time.monotonic() + max(0.0, timeout))
-        while True:
-            remaining = self.deadline - time.monotonic()
-            if remaining <= 0:
-                raise BusTimeoutError(f"no reply from {self.key!r} within {self.timeout:g} s")
-            wait = end - time.monotonic()
-            try:
-                kind, data = self.replies.get(timeout=max(0.0, min(remaining, wait)))
-            except queue.Empty:
-                if time.monotonic() >= end:
-                    return None
-                continue
-            if kind == "ok":
-                return data
-            if kind == "err":
-                self.errors.append(data)
-                continue
-            # done: the query finished without an ok reply
-            remote = [e for e in self.errors if e.startswith(_ERR_PREFIX)]
-            if remote:
-                raise RemoteError(remote[0][len(_ERR_PREFIX):].decode("utf-8", "replace"))
-            detail = self.errors[0].decode("utf-8", "replace") if self.errors else "no reply"
-            raise BusTimeoutError(f"no reply from {self.key!r} ({detail})")
+    def _finished(self) -> NoReturn:
+        """The query ended without an ok reply."""
+        remote = [e for e in self.errors if e.startswith(_ERR_PREFIX)]
+        if remote:
+            raise RemoteError(remote[0][len(_ERR_PREFIX):].decode("utf-8", "replace"))
+        detail = self.errors[0].decode("utf-8", "replace") if self.errors else "no reply"
+        raise BusTimeoutError(f"no reply from {self.key!r} ({detail})")
 
 
 class ZenohBus(DeclarationTracker, Bus):
@@ -304,19 +336,22 @@ class ZenohBus(DeclarationTracker, Bus):
         if self._closed:
             return ImmediateFailure(BusError("bus is closed"))
         zenoh = self._zenoh
-        pending = _ZenohPending(key, timeout)
+        token = zenoh.CancellationToken()
         try:
-            self._session.get(
+            # A FIFO: a ring channel drops the replies still queued once the query ends.
+            # Zenoh's thread would block only on more unread replies than it holds.
+            replies = self._session.get(
                 key,
-                zenoh.handlers.Callback(pending.on_reply, pending.on_done),
+                zenoh.handlers.FifoChannel(_REPLY_CAPACITY),
                 payload=bytes(payload),
                 timeout=float(timeout),
                 consolidation=zenoh.ConsolidationMode.NONE,
+                cancellation_token=token,
                 **_qos_options(zenoh, qos),
             )
         except Exception as exc:
             return ImmediateFailure(BusError(f"cannot send a request to {key!r}: {exc}"))
-        return pending
+        return _ZenohPending(key, timeout, replies, token, zenoh.ZError)
 
     # -- publish/subscribe ------------------------------------------------------------
 
