@@ -574,15 +574,15 @@ class ParametricCoordinator:
                              effective_iterations=counters.effective, message=message,
                              info=info)
         if reports:
-            coupling = -self.n.copy()
-            for name, rep in reports.items():
-                coupling[self.model.rows[name]] += rep.coupling
+            residual, scale = self._exact_residual(reports)
             objective = sum(rep.objective for rep in reports.values())
             result.x = [reports[name].x for name in self.names]
             result.objective = float(objective)
-            result.coupling_residual = float(np.max(np.abs(coupling), initial=0.0))
+            result.coupling_residual = residual
             info["certificate"] = {
                 "coupling_residual": result.coupling_residual,
+                # relative to 1 + max|n| + the largest summed |M_i x_i| of a row
+                "coupling_residual_scaled": residual / scale,
                 "duality_gap": float(objective - counters.dual_value),
                 "kkt_residual": max(max(rep.kkt_residual for rep in reports.values()),
                                     result.coupling_residual),

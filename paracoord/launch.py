@@ -520,7 +520,9 @@ def result_table(outcome: LaunchOutcome, problem: CoupledProblem) -> str:
         ("Newton steps", str(r.info.get("newton_steps", "-"))),
         ("effective rounds", f"{r.effective_iterations:.2f}"),
         ("agent solves", str(r.info.get("agent_solves", "-"))),
-        ("coupling residual", f"{r.coupling_residual:.3e}"),
+        ("coupling residual", f"{r.coupling_residual:.3e}" + (
+            f" ({cert['coupling_residual_scaled']:.1e} scaled by the coupling terms)"
+            if "coupling_residual_scaled" in cert else "")),
         ("duality gap", "-" if "duality_gap" not in cert else f"{cert['duality_gap']:.3e}"),
         ("bus requests / retries", f"{r.info.get('bus_requests', '-')} / "
                                    f"{r.info.get('bus_retries', '-')}"),

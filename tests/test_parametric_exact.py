@@ -89,6 +89,19 @@ def test_generic_problems_end_with_the_exact_newton_step():
     assert exact >= 4
 
 
+def test_the_scaled_coupling_residual_is_the_residual_over_the_coupling_terms():
+    problem = random_problem(5, 12, 6, seed=7)
+    result = _solve(problem)
+    terms = [sub.M @ x for sub, x in zip(problem.subproblems, result.x, strict=True)]
+    residual = np.abs(sum(terms) - problem.n)
+    scale = 1.0 + np.max(np.abs(problem.n)) + np.max(sum(np.abs(t) for t in terms))
+    cert = result.info["certificate"]
+    assert cert["coupling_residual"] == pytest.approx(residual.max(), rel=1e-6, abs=1e-15)
+    assert cert["coupling_residual_scaled"] == pytest.approx(residual.max() / scale,
+                                                             rel=1e-6, abs=1e-17)
+    assert cert["coupling_residual_scaled"] <= 1e-9
+
+
 def test_only_invalid_agents_are_resolved():
     problem = random_problem(20, 15, 20, seed=3)
     result = _solve(problem)
