@@ -12,6 +12,8 @@ the coordinator never sees a local problem.
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from collections.abc import Mapping
 
 import numpy as np
@@ -77,7 +79,8 @@ class DualModel:
         self.grad: dict[str, np.ndarray] = {}
         self.value: dict[str, float] = {}
         self.regularized: dict[str, bool] = {}
-        self._pattern = _HessianPattern(self.rows, self.k) if self.k > SPARSE_THRESHOLD else None
+        self._pattern = _hessian_pattern(self.rows, self.k) if self.k > SPARSE_THRESHOLD \
+            else None
 
     # -- pieces ----------------------------------------------------------------------------
 
@@ -254,6 +257,30 @@ def _first_zero(grid: np.ndarray, slope: np.ndarray, default: float) -> float:
     return min(max(t, float(t_lo)), float(t_hi))
 
 
+#: Largest ``k * k`` for which :class:`_HessianPattern` marks entries in a dense mask.
+_MASK_ENTRIES = 1 << 24
+#: Patterns kept for the next solves (an MPC loop solves with the same rows every step).
+_PATTERN_CACHE_SIZE = 4
+_pattern_cache: OrderedDict[tuple, _HessianPattern] = OrderedDict()
+_pattern_lock = threading.Lock()
+
+
+def _hessian_pattern(rows: Mapping[str, np.ndarray], k: int) -> _HessianPattern:
+    """The :class:`_HessianPattern` of ``rows``, built once for the same rows."""
+    key = (k, tuple((name, r.tobytes()) for name, r in rows.items()))
+    with _pattern_lock:  # coordinators of one process may solve in several threads
+        pattern = _pattern_cache.get(key)
+        if pattern is not None:
+            _pattern_cache.move_to_end(key)
+            return pattern
+    pattern = _HessianPattern(rows, k)
+    with _pattern_lock:
+        _pattern_cache[key] = pattern
+        while len(_pattern_cache) > _PATTERN_CACHE_SIZE:
+            _pattern_cache.popitem(last=False)
+    return pattern
+
+
 class _HessianPattern:
     """The fixed sparsity of ``-sum_i Q_i``: the union of the blocks ``rows_i x rows_i``.
 
@@ -266,8 +293,18 @@ class _HessianPattern:
         keys = [
             np.tile(r, r.size) * k + np.repeat(r, r.size) for r in (rows[n] for n in names)
         ]  # column-major key of entry (rows[a], rows[b]), a the slow index
-        unique, inverse = np.unique(np.concatenate(keys) if keys else np.zeros(0, int),
-                                    return_inverse=True)
+        flat = np.concatenate(keys) if keys else np.zeros(0, dtype=np.int64)
+        if k * k <= _MASK_ENTRIES:
+            # A mark per entry of the k x k matrix instead of a sort of the keys: the
+            # blocks of a 24 h water MPC hold 0.3 M keys, whose np.unique took 20 ms
+            # of every MPC step.
+            mask = np.zeros(k * k, dtype=bool)
+            mask[flat] = True
+            unique = np.flatnonzero(mask)
+            rank = np.cumsum(mask, dtype=np.int32) - 1
+            inverse = rank[flat].astype(np.int64)
+        else:
+            unique, inverse = np.unique(flat, return_inverse=True)
         self.k = k
         self.indices = unique % k
         self.indptr = np.searchsorted(unique // k, np.arange(k + 1))
@@ -275,6 +312,9 @@ class _HessianPattern:
         self.positions = {
             name: inverse[offsets[i] : offsets[i + 1]] for i, name in enumerate(names)
         }
+        # Shared by every matrix assembled on it, in this solve and the next ones.
+        for array in (self.indices, self.indptr, inverse):
+            array.setflags(write=False)
 
     def assemble(self, blocks: list[tuple[str, np.ndarray]]) -> sp.csc_matrix:
         """The CSC matrix of the sum of the given ``(agent, -Q_i)`` blocks."""

@@ -3,12 +3,15 @@ traces, and the move to the chosen point, checked against independent evaluation
 
 from __future__ import annotations
 
+from collections import OrderedDict
+
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
 from agents.qp.local_agent import LocalAgent
+from coordinator import dual_model
 from coordinator.dual_model import SPARSE_THRESHOLD, DualModel, newton_direction
 from plants.random_qp import random_problem
 
@@ -75,7 +78,11 @@ def test_advance_gives_the_gradient_value_and_hessian_at_the_chosen_point():
     np.testing.assert_allclose(model.gradient(), expected)
 
 
-def test_sparse_hessian_equals_the_dense_sum():
+@pytest.mark.parametrize("mark_in_mask", [True, False])
+def test_sparse_hessian_equals_the_dense_sum(monkeypatch, mark_in_mask):
+    # Both ways of building the pattern: a mask of the k x k entries, and a sort of the keys.
+    monkeypatch.setattr(dual_model, "_MASK_ENTRIES", 1 << 24 if mark_in_mask else 0)
+    monkeypatch.setattr(dual_model, "_pattern_cache", OrderedDict())
     k = SPARSE_THRESHOLD + 20
     rng = np.random.default_rng(0)
     rows = {f"a{i}": np.sort(rng.choice(k, size=30, replace=False)) for i in range(8)}
@@ -95,6 +102,33 @@ def test_sparse_hessian_equals_the_dense_sum():
         expected[np.ix_(r, r)] -= blocks[name]
     np.testing.assert_allclose(dense.negative_hessian(), expected, atol=1e-9)
     np.testing.assert_allclose(sparse.negative_hessian().toarray(), expected, atol=1e-9)
+
+
+def test_models_on_the_same_rows_share_one_pattern_and_sum_correctly(monkeypatch):
+    monkeypatch.setattr(dual_model, "_pattern_cache", OrderedDict())
+    k = SPARSE_THRESHOLD + 10
+    rng = np.random.default_rng(1)
+
+    def random_rows():
+        return {f"a{i}": np.sort(rng.choice(k, size=25, replace=False)) for i in range(6)}
+
+    rows, other_rows = random_rows(), random_rows()
+    first, again = DualModel(rows, np.zeros(k)), DualModel(dict(rows), np.zeros(k))
+    other = DualModel(other_rows, np.zeros(k))
+    assert again._pattern is first._pattern
+    assert other._pattern is not first._pattern
+    for model, model_rows in ((again, rows), (other, other_rows)):
+        expected = np.zeros((k, k))
+        for name, r in model_rows.items():
+            B = rng.normal(size=(r.size, r.size))
+            model.Q[name], model.grad[name], model.value[name] = -(B @ B.T), np.zeros(r.size), 0
+            expected[np.ix_(r, r)] += B @ B.T
+        hessian = model.negative_hessian()
+        np.testing.assert_allclose(hessian.toarray(), expected, atol=1e-9)
+        if hessian.indices.flags.writeable:  # what a caller does to its matrix stays there
+            hessian.indices[:] = 0
+            hessian.indptr[:] = 0
+        np.testing.assert_allclose(model.negative_hessian().toarray(), expected, atol=1e-9)
 
 
 @pytest.mark.parametrize("scale", [1e-6, 1e-2, 1e3])
