@@ -13,13 +13,12 @@ set up and change what the agents hold.
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import logging
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -31,7 +30,14 @@ from agents.qp.wire import piece_from_msg, point_from_msg, primal_from_msg, trac
 from coordinator.reply_check import ReplyMismatchError, check_answer
 from coordinator.transport import AGENT_METHODS, AgentTransport
 from protocol import keys
-from protocol.bus.base import Bus, BusTimeoutError, Declaration, PendingReply, RemoteError
+from protocol.bus.base import (
+    WAIT_WATCHER,
+    Bus,
+    BusTimeoutError,
+    Declaration,
+    PendingReply,
+    RemoteError,
+)
 from protocol.codec import CodecLimits, ProtocolError
 from protocol.convert import (
     settings_to_dict,
@@ -171,12 +177,16 @@ class _Call:
         time.sleep(self.policy.pause(self.attempts))
         self.pending = self._send()
 
+    def _server_lost(self) -> bool:
+        return self.lost is not None and self.lost() is not None
+
     def result(self) -> bytes:
         while True:
             try:
                 if self.lost is None:
                     return self.pending.result()
-                with _LOST_WATCH.watching(self.pending, self.lost):
+                # The watcher ends the blocked wait as soon as the server is known gone.
+                with WAIT_WATCHER.watching(self._server_lost, self.pending.cancel):
                     return self.pending.result()
             except BusTimeoutError:
                 if self.lost is not None and (why := self.lost()) is not None:
@@ -184,57 +194,6 @@ class _Call:
                 if not self.can_retry():
                     raise
                 self.resend()
-
-
-class _LostWatch:
-    """One thread that cancels the waits whose server is known to be gone.
-
-    A wait blocks on its reply (cheaper than waking up to poll); this thread
-    asks every waiting request's ``lost()`` every :data:`_LOST_POLL_S` and
-    cancels the wait of a lost server, which then ends at once.
-    """
-
-    def __init__(self) -> None:
-        self._cond = threading.Condition()
-        self._waits: dict[int, tuple[PendingReply, Callable[[], str | None]]] = {}
-        self._ids = itertools.count()
-        self._thread: threading.Thread | None = None
-
-    @contextlib.contextmanager
-    def watching(self, pending: PendingReply, lost: Callable[[], str | None]
-                 ) -> Iterator[None]:
-        with self._cond:
-            wait_id = next(self._ids)
-            self._waits[wait_id] = (pending, lost)
-            if self._thread is None or not self._thread.is_alive():
-                self._thread = threading.Thread(target=self._run, name="lost-watch",
-                                                daemon=True)
-                self._thread.start()
-            self._cond.notify()
-        try:
-            yield
-        finally:
-            with self._cond:
-                self._waits.pop(wait_id, None)
-
-    def _run(self) -> None:
-        while True:
-            with self._cond:
-                while not self._waits:
-                    self._cond.wait()
-                waits = list(self._waits.values())
-            for pending, lost in waits:
-                try:
-                    gone = lost() is not None
-                except Exception as exc:  # a faulty check must not stop the others
-                    log.debug("lost() failed: %s", exc)
-                    continue
-                if gone:
-                    pending.cancel()
-            time.sleep(_LOST_POLL_S)
-
-
-_LOST_WATCH = _LostWatch()
 
 
 def request_with_retries(bus: Bus, key: str, payload: bytes, policy: RetryPolicy,
@@ -251,9 +210,6 @@ def request_with_retries(bus: Bus, key: str, payload: bytes, policy: RetryPolicy
 class ServerLostError(BusTimeoutError):
     """The server's liveliness token vanished while a request to it was in flight."""
 
-
-#: How often a wait checks whether its server is still alive.
-_LOST_POLL_S = 0.05
 
 #: Error kinds after which the coordinator may move the subproblem and solve again.
 RECOVERABLE_KINDS = frozenset({"agent_lost", "timeout", "not_assigned", "bad_reply"})

@@ -153,6 +153,27 @@ def test_cancel_ends_a_blocked_wait_at_once(buses):
         release.set()
 
 
+def test_a_blocked_wait_ends_at_its_own_deadline(buses, monkeypatch):
+    server, client = buses
+    key = f"paracoord/{unique()}/held"
+    release = _held_server(server, client, key)
+    timeout = 0.4
+    if not isinstance(client, InProcessBus):
+        from protocol.bus import zenoh_bus
+
+        # Our deadline 0.4 s after the request, Zenoh's own query timeout 4.6 s later:
+        # the wait must not rely on Zenoh to end it.
+        monkeypatch.setattr(zenoh_bus, "_GRACE_S", -4.6)
+        timeout = 5.0
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(BusTimeoutError, match="within"):
+            client.request_async(key, b"held", timeout).result()
+        assert time.monotonic() - t0 < 2.0
+    finally:
+        release.set()
+
+
 def test_a_lost_server_ends_the_wait_of_a_request_with_retries(buses):
     from coordinator.bus_transport import RetryPolicy, ServerLostError, request_with_retries
 

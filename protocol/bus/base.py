@@ -28,19 +28,22 @@ the transport's defaults.
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import logging
 import queue
 import threading
 import time
 from abc import ABC, abstractmethod
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future
 from typing import Any
 
 from protocol.qos import QoS
 
 __all__ = [
+    "WAIT_WATCHER",
     "Bus",
     "BusError",
     "BusTimeoutError",
@@ -49,6 +52,7 @@ __all__ = [
     "RemoteError",
     "ReplyCache",
     "RequestCancelledError",
+    "WaitWatcher",
     "WorkerPool",
 ]
 
@@ -187,6 +191,59 @@ class PendingReply(ABC):
 
 #: How often :meth:`PendingReply.result` looks at a cancel while it waits by polling.
 _RESULT_POLL_S = 0.05
+
+
+class WaitWatcher:
+    """One daemon thread that ends blocked waits from outside.
+
+    A wait that blocks on its reply (cheaper than waking up to poll) registers a
+    ``check`` and an ``end`` with :meth:`watching`; every :data:`WATCH_PERIOD_S`
+    the thread calls ``end()`` for every registered wait whose ``check()`` is
+    true (its deadline passed, its server is known to be gone).
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._waits: dict[int, tuple[Callable[[], bool], Callable[[], None]]] = {}
+        self._ids = itertools.count()
+        self._thread: threading.Thread | None = None
+
+    @contextlib.contextmanager
+    def watching(self, check: Callable[[], bool], end: Callable[[], None]) -> Iterator[None]:
+        """Watch ``check`` for the duration of the ``with`` block."""
+        with self._cond:
+            wait_id = next(self._ids)
+            self._waits[wait_id] = (check, end)
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(target=self._run, name="wait-watcher",
+                                                daemon=True)
+                self._thread.start()
+            self._cond.notify()
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._waits.pop(wait_id, None)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._waits:
+                    self._cond.wait()
+                waits = list(self._waits.values())
+            for check, end in waits:
+                try:
+                    if check():
+                        end()
+                except Exception as exc:  # a faulty check must not stop the others
+                    log.debug("wait check failed: %s", exc)
+            time.sleep(WATCH_PERIOD_S)
+
+
+#: How often :class:`WaitWatcher` looks at the waits it watches.
+WATCH_PERIOD_S = 0.05
+#: The process's one :class:`WaitWatcher`.
+WAIT_WATCHER = WaitWatcher()
 
 
 class FuturePending(PendingReply):

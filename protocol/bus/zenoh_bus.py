@@ -12,8 +12,9 @@ Rules kept here (see the Zenoh pitfalls in the design notes):
   replies still queued when the query ends);
 * multicast scouting is off unless asked for, endpoints are explicit;
 * waits are interruptible by Ctrl-C (zenoh-python checks signals while a
-  channel blocks), with a deadline of our own on top of Zenoh's query timeout,
-  and end at once on :meth:`PendingReply.cancel` (a cancellation token).
+  channel blocks), with a deadline of our own on top of Zenoh's query timeout
+  (kept by :data:`~protocol.bus.base.WAIT_WATCHER` while a wait blocks), and
+  end at once on :meth:`PendingReply.cancel` (a cancellation token).
 
 Command-line flags follow the zenoh-python examples: ``--mode``,
 ``--connect``, ``--listen``, ``--config``, ``--no-multicast-scouting`` (plus
@@ -34,6 +35,7 @@ from dataclasses import dataclass, field
 from typing import Any, NoReturn
 
 from protocol.bus.base import (
+    WAIT_WATCHER,
     AliveCallback,
     Bus,
     BusError,
@@ -199,8 +201,17 @@ class _ZenohPending(PendingReply):
 
     def cancel(self) -> None:
         super().cancel()
+        self._end_query()
+
+    def _end_query(self) -> None:
         with contextlib.suppress(Exception):
             self.token.cancel()  # ends a blocked recv: the channel closes
+
+    def _expired(self) -> bool:
+        return time.monotonic() >= self.deadline
+
+    def _timeout(self) -> BusTimeoutError:
+        return BusTimeoutError(f"no reply from {self.key!r} within {self.timeout:g} s")
 
     def result(self) -> bytes:
         reply = self.poll(math.inf)
@@ -213,13 +224,20 @@ class _ZenohPending(PendingReply):
             self._raise_if_cancelled(self.key)
             now = time.monotonic()
             if now >= self.deadline:
-                raise BusTimeoutError(f"no reply from {self.key!r} within {self.timeout:g} s")
+                raise self._timeout()
             try:
-                # Zenoh's query timeout (before our deadline) closes the channel, so a
-                # blocking recv ends; a shorter wait looks at the channel every millisecond.
-                reply = self.replies.recv() if end >= self.deadline else self.replies.try_recv()
+                # A wait to the deadline blocks: Zenoh's query timeout closes the channel,
+                # and should it not, the watcher does at our deadline. A shorter wait
+                # looks at the channel every millisecond.
+                if end >= self.deadline:
+                    with WAIT_WATCHER.watching(self._expired, self._end_query):
+                        reply = self.replies.recv()
+                else:
+                    reply = self.replies.try_recv()
             except self._closed_error:
                 self._raise_if_cancelled(self.key)
+                if self._expired():
+                    raise self._timeout() from None
                 self._finished()
             if reply is None:
                 if now >= end:
