@@ -177,8 +177,8 @@ class _Call:
         time.sleep(self.policy.pause(self.attempts))
         self.pending = self._send()
 
-    def _server_lost(self) -> bool:
-        return self.lost is not None and self.lost() is not None
+    def _why_lost(self) -> str | None:
+        return self.lost() if self.lost is not None else None
 
     def result(self) -> bytes:
         while True:
@@ -186,10 +186,11 @@ class _Call:
                 if self.lost is None:
                     return self.pending.result()
                 # The watcher ends the blocked wait as soon as the server is known gone.
-                with WAIT_WATCHER.watching(self._server_lost, self.pending.cancel):
+                with WAIT_WATCHER.watching(lambda: self._why_lost() is not None,
+                                           self.pending.cancel):
                     return self.pending.result()
             except BusTimeoutError:
-                if self.lost is not None and (why := self.lost()) is not None:
+                if (why := self._why_lost()) is not None:
                     raise ServerLostError(why) from None
                 if not self.can_retry():
                     raise

@@ -312,7 +312,7 @@ class _HessianPattern:
         self.positions = {
             name: inverse[offsets[i] : offsets[i + 1]] for i, name in enumerate(names)
         }
-        # Shared by every matrix assembled on it, in this solve and the next ones.
+        # A cached pattern serves the next solves too: nothing may change it in place.
         for array in (self.indices, self.indptr, inverse):
             array.setflags(write=False)
 
