@@ -346,6 +346,36 @@ def test_a_shifted_start_far_from_the_optimum_gives_way_to_an_interior_point_pro
         assert changes[None] > budget + 1
 
 
+def test_failed_proposals_after_an_abandoned_shifted_start_fall_back_to_its_homotopy(
+        monkeypatch):
+    """PIQP at its iteration limit for the proposal of a warm MPC step (Barcelona-size
+    24 h loop): the agent follows the abandoned shifted set without a budget, exactly."""
+    from agents.qp.path_solver import PathSolver
+
+    horizon = 6
+    first, after = _two_mpc_steps(0.5, 3, horizon)
+    sub, new = first.subproblems[0], after.subproblems[0]
+    agent = LocalAgent(sub, AgentSettings(shifted_start_kinks=0))
+    lam = np.random.default_rng(3).normal(scale=1e-3, size=agent.rows.size)
+    agent.piece(lam)
+
+    def out_of_iterations(self, g, tol=None):
+        raise AgentError(self.name, "solver",
+                         "interior-point solver failed (Status.PIQP_MAX_ITER_REACHED)")
+
+    monkeypatch.setattr(PathSolver, "_interior_point", out_of_iterations)
+    agent.update_vectors(f=new.f, b=new.b, beq=new.beq, lb=new.lb, ub=new.ub,
+                         shift=stage_shift(sub.n_vars, sub.n_eq, sub.n_ineq, horizon))
+    piece = agent.piece(lam)
+    assert agent.stats["over_budget"] == 1
+    assert piece.changes > 1
+    _assert_exact(piece, new, agent.rows, lam)
+    # With no warm start to fall back to, the failure is reported clearly.
+    fresh = LocalAgent(sub, AgentSettings(shifted_start_kinks=0))
+    with pytest.raises(AgentError, match=r"no optimal active set found .*MAX_ITER"):
+        fresh.piece(lam)
+
+
 def test_a_shifted_set_that_is_optimal_as_it_stands_needs_no_proposal():
     sub = _two_mpc_steps(1.0, 0)[0].subproblems[0]
     agent = LocalAgent(sub, AgentSettings(shifted_start_kinks=0))

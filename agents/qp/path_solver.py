@@ -169,6 +169,7 @@ class PathSolver:
         guesses, self._guesses = self._guesses, []
         budget, self._guess_budget = self._guess_budget, None
         spent = 0
+        abandoned: ActiveSetFactor | None = None
         start = self._start_set(guesses)
         while start is not None:
             try:
@@ -177,24 +178,34 @@ class PathSolver:
                 # Far from the optimum: the interior-point proposal below.
                 spent = over.changes
                 self.stats.over_budget += 1
+                abandoned = start
                 break
             except (HomotopyError, SingularActiveSetError) as err:
                 self.stats.failures.append(f"warm start: {err}")
             # The next suggested set, then the last optimal one (once).
             tried_last = self.state is not None and start is self.state.kkt
             start = self._start_set(guesses, last=not tried_last)
-        try:
-            return spent + self._from(self._interior_point(g), g) + 1
-        except (HomotopyError, SingularActiveSetError) as err:
+        reason = ""
+        for tol in (None, 1e-3 * self.ipm_tol):
             # A loose interior point can propose an active set whose homotopy meets
             # nearly dependent rows; a tight one lands next to the optimal face.
-            self.stats.failures.append(f"interior-point start: {err}")
-        try:
-            return spent + self._from(self._interior_point(g, tol=1e-3 * self.ipm_tol), g) + 1
-        except (HomotopyError, SingularActiveSetError) as err:
-            raise AgentError(self.name, "solver",
-                             f"no optimal active set found (tight interior point: {err})"
-                             ) from None
+            try:
+                return spent + self._from(self._interior_point(g, tol=tol), g) + 1
+            except (HomotopyError, SingularActiveSetError) as err:
+                reason = f"interior-point start: {err}"
+            except AgentError as err:
+                if err.kind == "infeasible":
+                    raise
+                reason = err.detail
+            self.stats.failures.append(reason)
+        if abandoned is not None:
+            # The proposals failed (PIQP at its iteration limit on the Barcelona-size 24 h
+            # loop): the homotopy from the abandoned warm start is exact, only longer.
+            try:
+                return spent + self._from(abandoned, g)
+            except (HomotopyError, SingularActiveSetError) as err:
+                reason = f"{reason}; warm start without budget: {err}"
+        raise AgentError(self.name, "solver", f"no optimal active set found ({reason})")
 
     def _start_set(self, guesses: list[tuple[np.ndarray, np.ndarray]], last: bool = True
                    ) -> ActiveSetFactor | None:
