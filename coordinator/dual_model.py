@@ -23,7 +23,7 @@ import scipy.sparse.linalg as spla
 
 from agents.qp.piece import DualPiece, DualTrace
 
-__all__ = ["SPARSE_THRESHOLD", "DualModel", "LineSearch", "newton_direction"]
+__all__ = ["SPARSE_THRESHOLD", "DualModel", "LineSearch", "diagonal_positions", "newton_direction"]
 
 #: Above this many coupling rows the dual Hessian is assembled and factorized sparse.
 SPARSE_THRESHOLD = 300
@@ -120,6 +120,11 @@ class DualModel:
         for name in self.names:
             s[self.rows[name]] += np.abs(self.grad[name])
         return float(np.max(s, initial=0.0))
+
+    @property
+    def diagonal_positions(self) -> np.ndarray | None:
+        """Positions of the diagonal in the data of :meth:`negative_hessian` (sparse only)."""
+        return self._pattern.diagonal if self._pattern is not None else None
 
     def negative_hessian(self) -> np.ndarray | sp.csc_matrix:
         """``-sum_i Q_i`` scattered to global rows (positive semidefinite)."""
@@ -312,8 +317,9 @@ class _HessianPattern:
         self.positions = {
             name: inverse[offsets[i] : offsets[i + 1]] for i, name in enumerate(names)
         }
+        self.diagonal = diagonal_positions(self.indices, self.indptr, k)
         # A cached pattern serves the next solves too: nothing may change it in place.
-        for array in (self.indices, self.indptr, inverse):
+        for array in (self.indices, self.indptr, inverse, self.diagonal):
             array.setflags(write=False)
 
     def assemble(self, blocks: list[tuple[str, np.ndarray]]) -> sp.csc_matrix:
@@ -324,11 +330,25 @@ class _HessianPattern:
             data = np.bincount(pos, weights=vals, minlength=self.indices.size)
         else:
             data = np.zeros(self.indices.size)
-        return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.k, self.k))
+        matrix = sp.csc_matrix((data, self.indices, self.indptr), shape=(self.k, self.k))
+        matrix.has_sorted_indices = True  # the keys were sorted (column, then row)
+        return matrix
+
+
+def diagonal_positions(indices: np.ndarray, indptr: np.ndarray, k: int) -> np.ndarray:
+    """Position of every diagonal entry in the data of a CSC pattern without duplicate
+    entries (-1 for a column without a stored diagonal)."""
+    counts = np.diff(indptr)
+    cols = np.repeat(np.arange(k), counts)
+    hits = np.flatnonzero(indices == cols)
+    out = np.full(k, -1, dtype=np.int64)
+    out[cols[hits]] = hits
+    return out
 
 
 def newton_direction(
-    neg_hessian: np.ndarray | sp.csc_matrix, grad: np.ndarray, reg: float, flat: float = 0.0
+    neg_hessian: np.ndarray | sp.csc_matrix, grad: np.ndarray, reg: float, flat: float = 0.0,
+    diagonal: np.ndarray | None = None,
 ) -> np.ndarray:
     """Solve ``(-Q + D) d = grad`` for the ascent direction of the concave dual.
 
@@ -353,13 +373,30 @@ def newton_direction(
         Relative regularization.
     flat : float
         Relative damping of the rows without curvature.
+    diagonal : (k,) int ndarray, optional
+        For a sparse ``neg_hessian`` without duplicate entries: the positions of its diagonal
+        entries in its data (:func:`diagonal_positions`, kept by the model with its
+        pattern); found here when not given.
 
     Returns
     -------
     ndarray
         The direction ``d``.
     """
-    diag = neg_hessian.diagonal() if sp.issparse(neg_hessian) else np.diag(neg_hessian)
+    sparse = sp.issparse(neg_hessian)
+    stored = False
+    if sparse:
+        if neg_hessian.format != "csc":
+            neg_hessian = neg_hessian.tocsc()
+        if diagonal is None:
+            neg_hessian.sum_duplicates()  # one stored entry per position
+            diagonal = diagonal_positions(neg_hessian.indices, neg_hessian.indptr,
+                                          neg_hessian.shape[0])
+        # A row that no agent touches has no stored diagonal: then the general sum below.
+        stored = bool(np.all(diagonal >= 0))
+        diag = neg_hessian.data[diagonal] if stored else neg_hessian.diagonal()
+    else:
+        diag = np.diag(neg_hessian)
     # Relative to the largest curvature, whatever its units (an absolute floor of 1 made
     # the steps of problems whose dual curvatures are all below 1 depend on the costs' scale).
     top = float(np.max(diag, initial=0.0))
@@ -368,8 +405,19 @@ def newton_direction(
     delta = reg * np.maximum(diag, 0.0)
     no_curvature = diag <= 1e-12 * top
     delta[no_curvature] = (flat if flat > 0.0 else reg) * top
-    if sp.issparse(neg_hessian):
-        system = (neg_hessian + sp.diags(delta, format="csc")).tocsc()
+    if sparse:
+        if stored:
+            # The damping goes onto the stored diagonal: adding a sparse diagonal matrix
+            # merged the two patterns (1.4 ms of the 3.9 ms of a 696-row Newton step).
+            data = neg_hessian.data.copy()
+            data[diagonal] += delta
+            system = sp.csc_matrix((data, neg_hessian.indices.copy(),
+                                    neg_hessian.indptr.copy()), shape=neg_hessian.shape)
+            # The pattern's stored zeros (blocks' entries without curvature) would make
+            # SuperLU factorize a denser matrix: twice the time at 696 rows.
+            system.eliminate_zeros()
+        else:
+            system = (neg_hessian + sp.diags(delta, format="csc")).tocsc()
         # The system is symmetric: a minimum-degree order of A' + A fills less than
         # SuperLU's default (2.5 against 3.0 ms for the 696 rows of a 24 h water MPC).
         return spla.splu(system, permc_spec="MMD_AT_PLUS_A").solve(grad)

@@ -289,7 +289,8 @@ class ParametricCoordinator:
             neg_hess = model.negative_hessian()
             reg = min(s.max_hessian_reg, max(s.hessian_reg, residual / scale))
             d = newton_direction(neg_hess, grad, max(s.hessian_reg, reg / self._shrink),
-                                 (s.flat_damping or reg) / self._shrink)
+                                 (s.flat_damping or reg) / self._shrink,
+                                 model.diagonal_positions)
             if not float(grad @ d) > 0.0:
                 diag = neg_hess.diagonal() if hasattr(neg_hess, "diagonal") else np.diag(neg_hess)
                 top = float(np.max(diag, initial=0.0))

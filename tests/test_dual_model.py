@@ -147,6 +147,45 @@ def test_newton_direction_does_not_depend_on_the_units_of_the_curvature(scale, f
     np.testing.assert_allclose(scaled, base / scale, rtol=1e-9)
 
 
+@pytest.mark.parametrize("positions", ["model", "found", "missing_row"])
+def test_sparse_newton_direction_solves_the_damped_system(monkeypatch, positions):
+    """The damping goes onto the stored diagonal of the sparse Hessian: the direction
+    solves ``(-Q + D) d = grad`` with ``D`` built here from its definition (Marquardt's
+    ``reg * diag``, rows without curvature ``flat * max diag``), whether the positions of
+    the diagonal come from the model's pattern, are found from the matrix, or a row no
+    agent touches has no stored diagonal at all."""
+    import scipy.sparse as sp
+
+    monkeypatch.setattr(dual_model, "_pattern_cache", OrderedDict())
+    k = SPARSE_THRESHOLD + 12
+    rng = np.random.default_rng(5)
+    untouched = k - 1 if positions == "missing_row" else -1
+    pool = np.array([i for i in range(k) if i != untouched])
+    rows = {f"a{i}": np.sort(rng.choice(pool, size=40, replace=False)) for i in range(8)}
+    rows["a8"] = pool  # every other row touched at least once
+    model = DualModel(rows, np.zeros(k))
+    flat_rows = rng.choice(pool, size=5, replace=False)
+    for name, r in rows.items():
+        B = rng.normal(size=(r.size, 3 if name == "a8" else r.size))
+        B[np.isin(r, flat_rows)] = 0.0  # those rows get no curvature from any agent
+        model.Q[name], model.grad[name], model.value[name] = -(B @ B.T), np.zeros(r.size), 0
+    neg_q = model.negative_hessian()
+    grad = rng.normal(size=k)
+    reg, flat = 1e-3, 1e-2
+    dense = neg_q.toarray()
+    diag = np.diag(dense)
+    top = diag.max()
+    damping = reg * np.maximum(diag, 0.0)
+    damping[diag <= 1e-12 * top] = flat * top
+    expected = np.linalg.solve(dense + np.diag(damping), grad)
+    given_positions = model.diagonal_positions if positions == "model" else None
+    if positions == "missing_row":
+        assert given_positions is None and sp.csc_matrix(neg_q)[untouched].nnz == 0
+    d = newton_direction(neg_q, grad, reg, flat, given_positions)
+    np.testing.assert_allclose(d, expected, rtol=1e-8, atol=1e-10 * np.abs(expected).max())
+    np.testing.assert_allclose(neg_q.toarray(), dense)  # the caller's matrix is unchanged
+
+
 def test_the_maximizer_bound_of_short_traces_lies_beyond_the_maximizer():
     # Traces cut after a few kinks bound the summed dual's maximizer on the whole ray.
     informative = 0
