@@ -320,8 +320,11 @@ class _HessianPattern:
         else:
             unique, inverse = np.unique(flat, return_inverse=True)
         self.k = k
-        self.indices = unique % k
-        self.indptr = np.searchsorted(unique // k, np.arange(k + 1))
+        # scipy's own index type for this size: a CSC matrix then uses these arrays as
+        # they are instead of converting them at every Newton step.
+        index_type = np.int32 if unique.size < np.iinfo(np.int32).max else np.int64
+        self.indices = (unique % k).astype(index_type)
+        self.indptr = np.searchsorted(unique // k, np.arange(k + 1)).astype(index_type)
         offsets = np.cumsum([0] + [key.size for key in keys])
         self.positions = {
             name: inverse[offsets[i] : offsets[i + 1]] for i, name in enumerate(names)
