@@ -136,7 +136,7 @@ class DualModel:
                 self._stacked = (positions, np.empty(positions.size))
             positions, values = self._stacked
             # Into one buffer kept with the model: fresh arrays of this size (2.3 MB at 24 h)
-            # cost page faults, 7 ms against 0.9 ms a sum in a probe of these sizes.
+            # cost page faults, 8-10 ms against 0.7 ms a sum in a probe of these sizes.
             np.concatenate([self.Q[name].ravel() for name in self.names], out=values)
             return self._pattern.assemble(positions, values, negate=True)
         neg = np.zeros((self.k, self.k))
@@ -401,7 +401,9 @@ def newton_direction(
         if neg_hessian.format != "csc":
             neg_hessian = neg_hessian.tocsc()
         if diagonal is None:
-            neg_hessian.sum_duplicates()  # one stored entry per position
+            if not neg_hessian.has_canonical_format:
+                neg_hessian = neg_hessian.copy()  # the caller's matrix stays as it was
+                neg_hessian.sum_duplicates()  # one stored entry per position
             diagonal = diagonal_positions(neg_hessian.indices, neg_hessian.indptr,
                                           neg_hessian.shape[0])
         # A row that no agent touches has no stored diagonal: then the general sum below.
@@ -420,13 +422,15 @@ def newton_direction(
     if sparse:
         if stored:
             # The damping goes onto the stored diagonal: adding a sparse diagonal matrix
-            # merged the two patterns (1.4 ms of the 3.9 ms of a 696-row Newton step).
+            # merged the two patterns (4.15-4.21 against 3.55-4.04 ms a direction at the
+            # 696 rows of a 24 h water MPC).
             data = neg_hessian.data.copy()
             data[diagonal] += delta
             system = sp.csc_matrix((data, neg_hessian.indices.copy(),
                                     neg_hessian.indptr.copy()), shape=neg_hessian.shape)
             # The pattern's stored zeros (blocks' entries without curvature) would make
-            # SuperLU factorize a denser matrix: twice the time at 696 rows.
+            # SuperLU factorize a denser matrix: with them a warm step of the 24 h water
+            # MPC took 0.64-0.67 s instead of 0.50-0.54 s.
             system.eliminate_zeros()
         else:
             system = (neg_hessian + sp.diags(delta, format="csc")).tocsc()

@@ -186,6 +186,32 @@ def test_sparse_newton_direction_solves_the_damped_system(monkeypatch, positions
     np.testing.assert_allclose(neg_q.toarray(), dense)  # the caller's matrix is unchanged
 
 
+def test_sparse_newton_direction_with_duplicate_entries_leaves_the_matrix_as_it_was():
+    """A CSC matrix that stores one position twice (a valid scipy matrix: the entries
+    add up) gives the direction of its sum, and the caller's arrays are not touched."""
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(7)
+    B = rng.normal(size=(6, 6))
+    dense = B @ B.T
+    coo = sp.coo_matrix(dense)
+    # Every entry stored twice, halves of it.
+    rows = np.concatenate([coo.row, coo.row])
+    cols = np.concatenate([coo.col, coo.col])
+    vals = np.concatenate([0.5 * coo.data, 0.5 * coo.data])
+    order = np.lexsort((rows, cols))
+    indptr = np.searchsorted(cols[order], np.arange(7))
+    matrix = sp.csc_matrix((vals[order], rows[order], indptr), shape=(6, 6))
+    assert not matrix.has_canonical_format
+    before = (matrix.data.copy(), matrix.indices.copy(), matrix.indptr.copy())
+    grad = rng.normal(size=6)
+    d = newton_direction(matrix, grad, 1e-3)
+    damped = dense + np.diag(1e-3 * np.diag(dense))
+    np.testing.assert_allclose(d, np.linalg.solve(damped, grad), rtol=1e-9)
+    for now, was in zip((matrix.data, matrix.indices, matrix.indptr), before, strict=True):
+        np.testing.assert_array_equal(now, was)
+
+
 def test_the_maximizer_bound_of_short_traces_lies_beyond_the_maximizer():
     # Traces cut after a few kinks bound the summed dual's maximizer on the whole ray.
     informative = 0
