@@ -81,8 +81,8 @@ class DualModel:
         self.regularized: dict[str, bool] = {}
         self._pattern = _hessian_pattern(self.rows, self.k) if self.k > SPARSE_THRESHOLD \
             else None
-        #: The pattern positions of all agents' blocks in order, and a buffer for their values.
-        self._stacked: tuple[np.ndarray, np.ndarray] | None = None
+        #: The values of all agents' blocks, raveled in order (see :meth:`negative_hessian`).
+        self._values: np.ndarray | None = None
 
     # -- pieces ----------------------------------------------------------------------------
 
@@ -131,14 +131,12 @@ class DualModel:
     def negative_hessian(self) -> np.ndarray | sp.csc_matrix:
         """``-sum_i Q_i`` scattered to global rows (positive semidefinite)."""
         if self._pattern is not None:
-            if self._stacked is None:
-                positions = np.concatenate([self._pattern.positions[n] for n in self.names])
-                self._stacked = (positions, np.empty(positions.size))
-            positions, values = self._stacked
+            if self._values is None:
+                self._values = np.empty(self._pattern.all_positions.size)
             # Into one buffer kept with the model: fresh arrays of this size (2.3 MB at 24 h)
             # cost page faults, 8-10 ms against 0.7 ms a sum in a probe of these sizes.
-            np.concatenate([self.Q[name].ravel() for name in self.names], out=values)
-            return self._pattern.assemble(positions, values, negate=True)
+            np.concatenate([self.Q[name].ravel() for name in self.names], out=self._values)
+            return self._pattern.assemble(self._values, negate=True)
         neg = np.zeros((self.k, self.k))
         for name in self.names:
             r = self.rows[name]
@@ -329,17 +327,19 @@ class _HessianPattern:
         self.positions = {
             name: inverse[offsets[i] : offsets[i + 1]] for i, name in enumerate(names)
         }
+        #: The positions of all blocks, in the order of ``rows`` (a model's agents' order).
+        #: Left writeable, unlike the arrays below (nothing changes it either): np.bincount
+        #: reads a read-only index array 10-30 % slower.
+        self.all_positions = inverse.copy()
         self.diagonal = diagonal_positions(self.indices, self.indptr, k)
         # A cached pattern serves the next solves too: nothing may change it in place.
         for array in (self.indices, self.indptr, inverse, self.diagonal):
             array.setflags(write=False)
 
-    def assemble(self, positions: np.ndarray, values: np.ndarray, negate: bool = False
-                 ) -> sp.csc_matrix:
-        """The CSC matrix of the sum of ``values`` (the raveled blocks) at their pattern
-        ``positions`` (the blocks' :attr:`positions` in the same order), negated with
-        ``negate``."""
-        data = np.bincount(positions, weights=values, minlength=self.indices.size)
+    def assemble(self, values: np.ndarray, negate: bool = False) -> sp.csc_matrix:
+        """The CSC matrix of the sum of ``values`` (every block raveled, in the order of the
+        pattern's ``rows``) at :attr:`all_positions`, negated with ``negate``."""
+        data = np.bincount(self.all_positions, weights=values, minlength=self.indices.size)
         if negate:
             np.negative(data, out=data)
         matrix = sp.csc_matrix((data, self.indices, self.indptr), shape=(self.k, self.k))
