@@ -30,6 +30,7 @@ zero first (no change of the dual Hessian then).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -233,8 +234,7 @@ def follow(
                 segments[-1].t1 = t
             return ActiveSetState(kkt, x, mu), segments, t, changes
         step, row, joins, upper = rays.ratio_test(kkt, in_active, Cx, Cdx, mu, dmu, t,
-                                                  t_end - t, float(np.max(np.abs(dx),
-                                                                          initial=0.0)))
+                                                  t_end - t, _max_abs(dx))
         if row < 0:
             x = x + (t_end - t) * dx
             mu = mu + (t_end - t) * dmu
@@ -254,8 +254,11 @@ def follow(
             updates.append(change)
         changes += 1
         since_refresh += 1
-        in_active[:] = False
-        in_active[kkt.active] = True
+        if proj is None:  # an exchange (or a dependent row): two rows may have changed
+            in_active[:] = False
+            in_active[kkt.active] = True
+        else:
+            in_active[row] = joins
         if proj is None or since_refresh >= _REFRESH_EVERY:
             # A fresh KKT solve: exact point on the path, and unique multipliers after an
             # exchange (they are not continuous where the active rows are dependent).
@@ -282,7 +285,7 @@ def follow(
                 dmu = dmu + alpha * proj.q
                 dmu[row] = 0.0
             direction = (dx + alpha * proj.p, dmu, Cdx + alpha * proj.Cp, Mdx + alpha * proj.Mp)
-        if not np.all(np.isfinite(x)):
+        if not math.isfinite(float(x.sum())):  # a NaN or an infinity anywhere
             raise HomotopyError("non-finite point after an active-set change")
 
 
@@ -329,40 +332,49 @@ class _RayData:
         else:
             rate_up, rate_lo = Cdx, -Cdx
         best, row, joins, upper = np.inf, -1, True, True
-        up = np.flatnonzero(inactive & self.fin_up & (rate_up > tol_rate))
+        up = (inactive & self.fin_up & (rate_up > tol_rate)).nonzero()[0]
         if up.size:
             gap = self.bu0[up] - Cx[up]
             if self.moving_bounds:
                 gap += t * self.dbu[up]
             steps = np.maximum(gap, 0.0) / rate_up[up]
-            i = int(np.argmin(steps))
+            i = int(steps.argmin())
             best, row = float(steps[i]), int(up[i])
-        lo = np.flatnonzero(inactive & self.fin_lo & (rate_lo > tol_rate))
+        lo = (inactive & self.fin_lo & (rate_lo > tol_rate)).nonzero()[0]
         if lo.size:
             gap = Cx[lo] - self.bl0[lo]
             if self.moving_bounds:
                 gap -= t * self.dbl[lo]
             steps = np.maximum(gap, 0.0) / rate_lo[lo]
-            i = int(np.argmin(steps))
+            i = int(steps.argmin())
             if steps[i] < best:
                 best, row, upper = float(steps[i]), int(lo[i]), False
         ineq = self.ineq_rows[kkt.active]
         if ineq.any():
             act = kkt.active[ineq]
-            sign = np.where(kkt.upper[ineq], 1.0, -1.0)
+            sign = kkt.upper[ineq] * 2.0 - 1.0  # +1 upper, -1 lower side
             dm = sign * dmu[act]
-            mu_tol = 1e-13 * (1.0 + float(np.max(np.abs(mu), initial=0.0)) + np.abs(dm))
+            mu_tol = 1e-13 * (1.0 + _max_abs(mu) + np.abs(dm))
             # The signed multiplier (>= 0 on the active side) leaves when it falls to 0.
-            falling = np.flatnonzero(dm < -mu_tol)
+            falling = (dm < -mu_tol).nonzero()[0]
             if falling.size:
                 m = sign[falling] * mu[act[falling]]
                 steps = np.maximum(m, 0.0) / -dm[falling]
-                i = int(np.argmin(steps))
+                i = int(steps.argmin())
                 if steps[i] < best:
                     best, row, joins = float(steps[i]), int(act[falling[i]]), False
         if not np.isfinite(best) or best > room:
             return room, -1, False, False
         return best, row, joins, upper
+
+
+def _max_abs(v: np.ndarray) -> float:
+    """``max |v|`` (0 for an empty ``v``).
+
+    Array methods, not numpy's functions, in the kinks' hot path: a function's dispatch
+    costs some microseconds, as much as its work on a few thousand rows.
+    """
+    return float(np.abs(v).max()) if v.size else 0.0
 
 
 def _change(kkt: ActiveSetFactor, mu: np.ndarray, row: int, joins: bool, upper: bool

@@ -331,7 +331,9 @@ class ActiveSetFactor:
 
     # -- borders -------------------------------------------------------------------------------
 
-    def _column(self, kind: int, index: int) -> np.ndarray:
+    def _column(self, kind: int, index: int,
+                var_columns: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
+        """The border column of a new border (``var_columns``: see :meth:`_var_columns`)."""
         qp, base = self.qp, self.base
         b = np.zeros(base.size)
         if kind == _FIX:
@@ -344,11 +346,20 @@ class ActiveSetFactor:
             ok = pos >= 0
             b[pos[ok]] = qp.G.data[start:end][ok]
         else:  # var: its column of H on base-free variables and of G on base rows
-            b[: base.nf] = _column_of(qp.H, index, qp.n)[base.fi]
-            b[base.nf :] = _column_of(qp.GT, index, qp.G.shape[0])[base.gen]
+            assert var_columns is not None
+            col_h, col_g = var_columns
+            b[: base.nf] = col_h[base.fi]
+            b[base.nf :] = col_g[base.gen]
         return b
 
-    def _cross(self, kind: int, index: int) -> np.ndarray:
+    def _var_columns(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """Variable ``index``'s columns of ``H`` and of ``G`` (dense; computed once for the
+        border column and the border-border block of a ``var`` border)."""
+        qp = self.qp
+        return _column_of(qp.H, index, qp.n), _column_of(qp.GT, index, qp.G.shape[0])
+
+    def _cross(self, kind: int, index: int,
+               var_columns: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
         """Entries of the border-border block between a new border and the existing ones."""
         qp, nb = self.qp, self._nb
         out = np.zeros(nb + 1)
@@ -356,8 +367,8 @@ class ActiveSetFactor:
             return out
         kinds, idx = self._kind[:nb], self._idx[:nb]
         if kind == _VAR:
-            col_h = _column_of(qp.H, index, qp.n)
-            col_g = _column_of(qp.GT, index, qp.G.shape[0])
+            assert var_columns is not None
+            col_h, col_g = var_columns
             out[:nb] = np.where(kinds == _VAR, col_h[idx], 0.0) + np.where(
                 kinds == _ROW, col_g[np.minimum(idx, qp.G.shape[0] - 1)], 0.0)
             out[nb] = self._hdiag[index]
@@ -370,7 +381,8 @@ class ActiveSetFactor:
         nb = self._nb
         if nb == self._B.shape[1]:
             raise RuntimeError("border capacity exceeded")
-        b = self._column(kind, index)
+        var_columns = self._var_columns(index) if kind == _VAR else None
+        b = self._column(kind, index, var_columns)
         stacked = index if kind == _FIX else self.qp.n + index if kind == _ROW else -1
         cached = self._base_solve
         if stacked >= 0 and cached is not None and cached[0] == stacked \
@@ -379,7 +391,7 @@ class ActiveSetFactor:
             y = cached[2]
         else:
             y = self.base.solve_reduced(b)
-        cross = self._cross(kind, index)
+        cross = self._cross(kind, index, var_columns)
         new = np.empty((nb + 1, nb + 1))
         new[:nb, :nb] = self._S
         if nb:
@@ -395,7 +407,7 @@ class ActiveSetFactor:
 
     def _find(self, kind: int, index: int) -> int:
         nb = self._nb
-        hits = np.flatnonzero((self._kind[:nb] == kind) & (self._idx[:nb] == index))
+        hits = ((self._kind[:nb] == kind) & (self._idx[:nb] == index)).nonzero()[0]
         return int(hits[0]) if hits.size else -1
 
     def _remove_border(self, k: int) -> None:
@@ -421,7 +433,7 @@ class ActiveSetFactor:
         else:
             k = self._find(_DROP, row - n)
             self._remove_border(k) if k >= 0 else self._add_border(_ROW, row - n)
-        pos = int(np.searchsorted(self.active, row))
+        pos = int(self.active.searchsorted(row))
         # Slices, not np.insert: this runs at every kink, and np.insert costs 20 us.
         self._after_change(
             np.concatenate([self.active[:pos], np.array([row], dtype=np.int64),
@@ -448,11 +460,12 @@ class ActiveSetFactor:
 
     # -- solves ----------------------------------------------------------------------------------
 
-    def _bordered(self, r0: np.ndarray, s: np.ndarray, row: int = -1
-                  ) -> tuple[np.ndarray, np.ndarray]:
-        z0 = self.base.solve_reduced(r0)
-        if row >= 0:
-            self._base_solve = (row, self.refactorizations, z0)
+    def _bordered(self, r0: np.ndarray, s: np.ndarray, row: int = -1,
+                  z0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        if z0 is None:
+            z0 = self.base.solve_reduced(r0)
+            if row >= 0:
+                self._base_solve = (row, self.refactorizations, z0)
         nb = self._nb
         if not nb:
             return z0.copy(), np.zeros(0)
@@ -554,7 +567,7 @@ class ActiveSetFactor:
         qp, n = self.qp, self.qp.n
         a = _stacked_row(qp, row)
         r0, s = self._rhs(a, np.zeros(qp.G.shape[0]), None)
-        z, y = self._bordered(r0, s, row)
+        z, y = self._bordered(r0, s, row, self._known_base_solve(row))
         p = np.zeros(n)
         nu = self._assemble(z, y, p)
         p[self._fixed] = 0.0
@@ -564,6 +577,25 @@ class ActiveSetFactor:
         fixed = self.active[self._bmask]
         q[fixed] = (a - Hp - qp.GTm @ nu)[fixed]
         return RowProjection(p, q, float(a @ p), Cp, Mp)
+
+    def _known_base_solve(self, row: int) -> np.ndarray | None:
+        """The base solve of stacked ``row``'s projection where it is known without a solve.
+
+        A bound of a variable fixed in the base has no part in the base system (its
+        right-hand side is zero), and a general row of the base is the base matrix's own
+        column of its multiplier (the solve is that unit vector). These are the rows that
+        leave the active set at most kinks: each saves a banded solve.
+        """
+        if row < self.qp.n:
+            if self._base_pos[row] < 0:
+                return np.zeros(self.base.size)
+            return None
+        k = self._row_pos[row - self.qp.n]
+        if k < 0:
+            return None
+        z0 = np.zeros(self.base.size)
+        z0[k] = 1.0
+        return z0
 
     def dependence(self, row: int) -> np.ndarray:
         """``alpha`` (stacked) with ``c_row = sum_k alpha_k c_k`` over the active rows (valid when

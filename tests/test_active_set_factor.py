@@ -1,0 +1,120 @@
+"""The bordered factorization of a changing active set against dense KKT solves of the test's
+own: after every join and leave, the projection of the changed row (the quantity a homotopy
+kink needs) and the point of a solve equal those of the dense system of the current set.
+
+Rows that leave are mostly those of the base factorization (a bound of a variable fixed in
+the base, a general row of the base), whose base solves the factor knows without solving;
+rows that join again after they left exercise the removal of a border."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from hypothesis import given
+from hypothesis import strategies as st
+
+from agents.qp.kkt import ActiveSetFactor
+from agents.qp.local_qp import LocalQP
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def _random_qp(rng: np.random.Generator, n: int) -> LocalQP:
+    # A time-stage-like problem: tridiagonal H, rows on a few neighbouring variables.
+    main = 2.0 + rng.random(n)
+    off = -0.5 * rng.random(n - 1)
+    H = sp.diags([off, main, off], [-1, 0, 1], format="csr")
+    def rows(count: int) -> sp.csr_matrix:
+        R = np.zeros((count, n))
+        for i in range(count):
+            start = int(rng.integers(0, n - 4))
+            R[i, start : start + 4] = rng.standard_normal(4)
+        return sp.csr_matrix(R)
+    p, m = n // 10, n // 4
+    lb, ub = -np.ones(n), np.ones(n)
+    lb[0] = ub[0] = 0.25  # a fixed variable: an equality bound
+    M = sp.csr_matrix(rng.standard_normal((3, n)) * (rng.random((3, n)) < 0.2))
+    return LocalQP(H, M, rows(p), rng.standard_normal(p), rows(m), rng.random(m), lb, ub)
+
+
+def _stacked_rows(qp: LocalQP) -> np.ndarray:
+    return np.vstack([np.eye(qp.n), qp.G.toarray()])
+
+
+def _dense_projection(qp: LocalQP, active: np.ndarray, row: int) -> tuple[np.ndarray, np.ndarray]:
+    """``p`` and stacked ``q`` with ``H p + C_W' q = c``, ``C_W p = 0`` (a dense solve)."""
+    C = _stacked_rows(qp)
+    CW = C[active]
+    w = active.size
+    K = np.block([[qp.H.toarray(), CW.T], [CW, np.zeros((w, w))]])
+    sol = np.linalg.solve(K, np.concatenate([C[row], np.zeros(w)]))
+    q = np.zeros(qp.n_rows)
+    q[active] = sol[qp.n :]
+    return sol[: qp.n], q
+
+
+def _independent(qp: LocalQP, active: np.ndarray, row: int) -> bool:
+    C = _stacked_rows(qp)
+    rows = C[np.append(active, row)]
+    return np.linalg.matrix_rank(rows, tol=1e-8) == rows.shape[0]
+
+
+def _check_projection(kkt: ActiveSetFactor, qp: LocalQP, row: int) -> None:
+    proj = kkt.projection_full(row)
+    p, q = _dense_projection(qp, kkt.active, row)
+    scale = 1.0 + np.max(np.abs(p))
+    np.testing.assert_allclose(proj.p, p, atol=1e-9 * scale, rtol=0)
+    np.testing.assert_allclose(proj.q, q, atol=1e-9 * (1.0 + np.max(np.abs(q))), rtol=0)
+    c = _stacked_rows(qp)[row]
+    assert proj.cpc == pytest.approx(float(c @ p), rel=1e-9, abs=1e-12)
+    np.testing.assert_allclose(proj.Mp, qp.M @ p, atol=1e-9 * scale, rtol=0)
+
+
+@given(seed=st.integers(0, 2**32 - 1), n=st.sampled_from([24, 90]),
+       max_borders=st.sampled_from([3, 24]))
+def test_projections_and_solves_follow_every_change_of_the_active_set(
+        seed: int, n: int, max_borders: int) -> None:
+    # n = 24: the dense base; n = 90: the banded base (its KKT system above 64 unknowns);
+    # 3 borders: the base is refactorized often, and the base rows change with it.
+    rng = np.random.default_rng(seed)
+    qp = _random_qp(rng, n)
+    bounds = rng.choice(np.arange(1, n), size=n // 6, replace=False)
+    general = n + rng.choice(np.arange(qp.G.shape[0]), size=qp.G.shape[0] // 3, replace=False)
+    active = np.array([0], dtype=np.int64)
+    for row in np.concatenate([n + np.arange(qp.p), bounds, general]):
+        if row not in active and _independent(qp, active, int(row)):
+            active = np.sort(np.append(active, row))
+    upper = rng.random(active.size) < 0.5
+    kkt = ActiveSetFactor(qp, active, upper, max_borders=max_borders)
+    left: list[int] = []
+    base_leaves = 0
+    for _ in range(40):
+        inequality = kkt.active[~qp.is_eq[kkt.active]]
+        if (rng.random() < 0.5 or not left) and inequality.size:
+            row = int(rng.choice(inequality))
+            base_leaves += bool(np.isin(row, kkt.base.active))
+            kkt.leave(row)
+            _check_projection(kkt, qp, row)  # the row that just left, as at a kink
+            left.append(row)
+        else:
+            # A row that left before (its border goes), or one never active.
+            inactive = np.setdiff1d(np.flatnonzero(~qp.is_eq), kkt.active)
+            row = int(rng.choice(left) if rng.random() < 0.7 else rng.choice(inactive))
+            if row in kkt.active or not _independent(qp, kkt.active, row):
+                continue
+            _check_projection(kkt, qp, row)  # before it joins, as at a kink
+            kkt.join(row, bool(rng.random() < 0.5))
+            if row in left:
+                left.remove(row)
+        g = rng.standard_normal(n)
+        h = rng.standard_normal(kkt.active.size)
+        h[kkt.active == 0] = 0.25
+        x, mu = kkt.solve(g, h)
+        C = _stacked_rows(qp)
+        np.testing.assert_allclose(C[kkt.active] @ x, h, atol=1e-9 * (1.0 + np.max(np.abs(x))))
+        stationarity = qp.H @ x + g + C.T @ mu
+        assert np.max(np.abs(stationarity)) <= 1e-8 * (1.0 + np.max(np.abs(mu)))
+        inactive_rows = np.setdiff1d(np.arange(qp.n_rows), kkt.active)
+        assert not np.any(mu[inactive_rows])
+    assert base_leaves  # rows of the base factorization left (the solves known without one)
