@@ -307,10 +307,13 @@ class PathSolver:
         kkt = self.state.kkt if self.state is not None else None
         if kkt is not None and not (np.array_equal(kkt.active, segment.active)
                                     and np.array_equal(kkt.upper, segment.upper)):
-            now = dict(zip(kkt.active.tolist(), kkt.upper.tolist(), strict=True))
-            then = dict(zip(segment.active.tolist(), segment.upper.tolist(), strict=True))
-            leave = [r for r, side in now.items() if then.get(r) != side]
-            join = [(r, side) for r, side in then.items() if now.get(r) != side]
+            # Rows with their sides as sorted keys ``2 row + upper``: set differences of
+            # arrays, not Python loops over every active row (0.6 ms a rewind at 24 h).
+            now = 2 * kkt.active + kkt.upper
+            then = 2 * segment.active + segment.upper
+            leave = (np.setdiff1d(now, then, assume_unique=True) // 2).tolist()
+            joining = np.setdiff1d(then, now, assume_unique=True)
+            join = list(zip((joining // 2).tolist(), (joining % 2 == 1).tolist(), strict=True))
             if len(leave) + len(join) <= self.max_borders // 2:
                 try:
                     for r in leave:
