@@ -1,6 +1,7 @@
 """The bordered factorization of a changing active set against dense KKT solves of the test's
 own: after every join and leave, the projection of the changed row (the quantity a homotopy
-kink needs) and the point of a solve equal those of the dense system of the current set.
+kink needs), the point of a solve and the dual Hessian equal those of the dense system of
+the current set.
 
 Rows that leave are mostly those of the base factorization (a bound of a variable fixed in
 the base, a general row of the base), whose base solves the factor knows without solving;
@@ -54,6 +55,17 @@ def _dense_projection(qp: LocalQP, active: np.ndarray, row: int) -> tuple[np.nda
     return sol[: qp.n], q
 
 
+def _dense_dual_hessian(qp: LocalQP, active: np.ndarray) -> np.ndarray:
+    """``-M P M'`` of the active set (``P M'`` from one dense KKT solve per coupling row)."""
+    C = _stacked_rows(qp)
+    CW = C[active]
+    w = active.size
+    K = np.block([[qp.H.toarray(), CW.T], [CW, np.zeros((w, w))]])
+    M = qp.M.toarray()
+    rhs = np.vstack([M.T, np.zeros((w, M.shape[0]))])
+    return -M @ np.linalg.solve(K, rhs)[: qp.n]
+
+
 def _independent(qp: LocalQP, active: np.ndarray, row: int) -> bool:
     C = _stacked_rows(qp)
     rows = C[np.append(active, row)]
@@ -87,6 +99,8 @@ def test_projections_and_solves_follow_every_change_of_the_active_set(
             active = np.sort(np.append(active, row))
     upper = rng.random(active.size) < 0.5
     kkt = ActiveSetFactor(qp, active, upper, max_borders=max_borders)
+    Q = _dense_dual_hessian(qp, kkt.active)  # no borders yet: from the base itself
+    np.testing.assert_allclose(kkt.dual_hessian(), Q, atol=1e-9 * (1.0 + np.abs(Q).max()))
     left: list[int] = []
     base_leaves = 0
     for _ in range(40):
@@ -117,4 +131,7 @@ def test_projections_and_solves_follow_every_change_of_the_active_set(
         assert np.max(np.abs(stationarity)) <= 1e-8 * (1.0 + np.max(np.abs(mu)))
         inactive_rows = np.setdiff1d(np.arange(qp.n_rows), kkt.active)
         assert not np.any(mu[inactive_rows])
+        # The piece's Hessian: from the base factorization when there are no borders.
+        Q = _dense_dual_hessian(qp, kkt.active)
+        np.testing.assert_allclose(kkt.dual_hessian(), Q, atol=1e-9 * (1.0 + np.abs(Q).max()))
     assert base_leaves  # rows of the base factorization left (the solves known without one)

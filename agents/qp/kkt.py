@@ -610,7 +610,14 @@ class ActiveSetFactor:
         return alpha
 
     def dual_hessian(self) -> np.ndarray:
-        """Dual Hessian of the current active set (a fresh factorization)."""
+        """Dual Hessian of the current active set.
+
+        Without borders the base factorization is that of the current set (the sides
+        of its rows do not enter the matrix); with borders a fresh factorization, whose
+        solves carry no border's rounding into the piece.
+        """
+        if self._nb == 0:
+            return self.base.dual_hessian()
         return ReducedKKT(self.qp, self.active, self.upper).dual_hessian()
 
 
