@@ -308,7 +308,7 @@ class PathSolver:
         if kkt is not None and not (np.array_equal(kkt.active, segment.active)
                                     and np.array_equal(kkt.upper, segment.upper)):
             # Rows with their sides as sorted keys ``2 row + upper``: set differences of
-            # arrays, not Python loops over every active row (0.6 ms a rewind at 24 h).
+            # arrays, not Python loops over every active row (a third of a rewind at 24 h).
             now = 2 * kkt.active + kkt.upper
             then = 2 * segment.active + segment.upper
             leave = (np.setdiff1d(now, then, assume_unique=True) // 2).tolist()
