@@ -23,7 +23,8 @@ import scipy.sparse.linalg as spla
 
 from agents.qp.piece import DualPiece, DualTrace
 
-__all__ = ["SPARSE_THRESHOLD", "DualModel", "LineSearch", "diagonal_positions", "newton_direction"]
+__all__ = ["SPARSE_THRESHOLD", "DualModel", "LineSearch", "diagonal_positions", "flat_rows",
+           "newton_direction"]
 
 #: Above this many coupling rows the dual Hessian is assembled and factorized sparse.
 SPARSE_THRESHOLD = 300
@@ -358,6 +359,19 @@ def diagonal_positions(indices: np.ndarray, indptr: np.ndarray, k: int) -> np.nd
     return out
 
 
+def flat_rows(diag: np.ndarray) -> np.ndarray:
+    """Mask of the coupling rows without curvature, given ``diag(-Q)`` of the summed dual.
+
+    A row is flat when its curvature is at most ``1e-12`` of the largest (zero up to
+    rounding): every coupled variable of the row is at a bound, and the dual is linear
+    along the row up to its next kink.
+    """
+    top = float(np.max(diag, initial=0.0))
+    if not top > 0.0:
+        top = 1.0
+    return diag <= 1e-12 * top
+
+
 def newton_direction(
     neg_hessian: np.ndarray | sp.csc_matrix, grad: np.ndarray, reg: float, flat: float = 0.0,
     diagonal: np.ndarray | None = None,
@@ -417,7 +431,7 @@ def newton_direction(
     if not top > 0.0:
         top = 1.0
     delta = reg * np.maximum(diag, 0.0)
-    no_curvature = diag <= 1e-12 * top
+    no_curvature = flat_rows(diag)
     delta[no_curvature] = (flat if flat > 0.0 else reg) * top
     if sparse:
         if stored:

@@ -25,10 +25,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 
 from agents.qp.errors import AgentError
 from agents.qp.piece import DualPiece, DualTrace, PrimalReport
-from coordinator.dual_model import DualModel, newton_direction
+from coordinator.dual_model import DualModel, flat_rows, newton_direction
 from coordinator.result import SolveResult
 from coordinator.transport import AgentTransport
 
@@ -291,8 +292,9 @@ class ParametricCoordinator:
             d = newton_direction(neg_hess, grad, max(s.hessian_reg, reg / self._shrink),
                                  (s.flat_damping or reg) / self._shrink,
                                  model.diagonal_positions)
+            diag = neg_hess.diagonal() if sp.issparse(neg_hess) else np.diag(neg_hess)
+            counters.trace[-1]["flat_rows"] = int(np.count_nonzero(flat_rows(diag)))
             if not float(grad @ d) > 0.0:
-                diag = neg_hess.diagonal() if hasattr(neg_hess, "diagonal") else np.diag(neg_hess)
                 top = float(np.max(diag, initial=0.0))
                 d = grad / (top if top > 0.0 else 1.0)
             d_norm = float(np.max(np.abs(d), initial=0.0))

@@ -48,7 +48,16 @@ def test_dwn3_closed_loop_report(capsys, tmp_path):
     # L-BFGS stops at the report's criterion: max flow error below 0.01 m3/h.
     assert report["methods"]["lbfgs"]["max_flow_diff"] < 0.01
     assert param["parallel_time_s"] > 0
-    assert {p.name for p in tmp_path.iterdir()} >= {"flows.png", "iterations_time.png"}
+    newton = param["per_step"]["newton"]
+    assert len(newton) == 3
+    for log, steps in zip(newton, param["per_step"]["newton_steps"], strict=True):
+        assert [set(e) for e in log] == [{"residual", "t", "kinks", "flat_rows"}] * int(steps) \
+            + [{"residual"}]
+        assert all(0.0 <= e["t"] <= 1.0 and e["kinks"] >= 0 for e in log[:-1])
+        # The solve stopped where the coupling residual is at rounding level.
+        assert log[-1]["residual"] <= 1e-6 * report["flow_range"]
+    assert {p.name for p in tmp_path.iterdir()} >= {"flows.png", "iterations_time.png",
+                                                    "newton_convergence.png"}
 
 
 def test_multipliers_shift_by_one_hour():

@@ -141,3 +141,27 @@ def test_rays_traced_lazily_take_the_same_newton_steps(kind, seed):
     assert lazy.info["newton_steps"] == whole.info["newton_steps"]
     assert lazy.iterations == whole.iterations + lazy.info["extension_rounds"]
     np.testing.assert_allclose(lazy.lam, whole.lam, atol=1e-9 * (1 + np.abs(whole.lam).max()))
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_the_trace_counts_the_coupling_rows_without_curvature(seed):
+    # Far from the optimum many coupled variables sit at bounds: their rows of the summed
+    # dual Hessian vanish. The first Newton step is taken at lam0, so its count must be
+    # the one of the agents' own pieces there, summed here.
+    problem = random_problem(4, 10, 12, seed=seed)
+    lam0 = np.full(problem.n.size, 50.0)
+    lam0[::2] = -50.0
+    with InProcessTransport(problem) as transport:
+        curvature = np.zeros(problem.n.size)
+        for name in transport.names:
+            rows = transport.rows[name]
+            curvature[rows] -= np.diag(transport.agent(name).piece(lam0[rows]).Q)
+    expected = int(np.count_nonzero(curvature <= 1e-12 * curvature.max()))
+    assert expected > 0
+    with InProcessTransport(problem) as transport:
+        result = solve_parametric(transport, problem.n, lam0=lam0)
+    assert result.status == "optimal"
+    steps = [entry for entry in result.info["trace"] if "t" in entry]
+    assert len(steps) == result.info["newton_steps"]
+    assert steps[0]["flat_rows"] == expected
+    assert all(0 <= entry["flat_rows"] <= problem.n.size for entry in steps)

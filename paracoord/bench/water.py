@@ -236,6 +236,8 @@ class _MethodTrace:
     answer_times: list[float] = field(default_factory=list)
     #: Other timings of the centralized baseline per step (``cold_time_s``, ...).
     variant_times: dict[str, list[float]] = field(default_factory=dict)
+    #: Parametric: per step, one entry per Newton step (see :func:`_newton_log`).
+    newton: list[list[dict[str, float | int]]] = field(default_factory=list)
 
     def count(self, key: str, value: float) -> None:
         self.counts.setdefault(key, []).append(float(value))
@@ -288,6 +290,8 @@ class _MethodTrace:
             }
             for key, values in self.variant_times.items():
                 out["warm_steps"][key] = mean(values[1:])
+        if self.newton:
+            out["per_step"]["newton"] = self.newton
         if any(self.messages):
             # Why a step did not end optimal, one line per step ("" for optimal steps).
             out["per_step"]["messages"] = list(self.messages)
@@ -305,6 +309,22 @@ class _MethodTrace:
         if served and answers and sum(answers):
             out["served_from_region_share"] = float(sum(served) / sum(answers))
         return out
+
+
+#: Fields of a Newton step kept in ``per_step.newton``.
+_NEWTON_FIELDS = ("residual", "t", "kinks", "flat_rows")
+
+
+def _newton_log(trace: Sequence[Mapping[str, Any]]) -> list[dict[str, float | int]]:
+    """The Newton steps of one parametric solve: coupling residual before the step, the
+    step ``t`` on its ray, the kinks of the summed dual on the ray's traced part and the
+    coupling rows without curvature in the Newton system; last, the residual where the
+    solve stopped (that entry has only ``residual``)."""
+    steps = [{key: entry[key] for key in _NEWTON_FIELDS} for entry in trace
+             if all(key in entry for key in _NEWTON_FIELDS)]
+    if trace and "residual" in trace[-1] and "t" not in trace[-1]:
+        steps.append({"residual": trace[-1]["residual"]})
+    return steps
 
 
 def _finite_max(values: Sequence[float]) -> float | None:
@@ -475,6 +495,7 @@ class _StepRunner:
         if method == "parametric":
             for key in _PARAMETRIC_COUNTS:
                 tr.count(key, result.info.get(key, 0.0))
+            tr.newton.append(_newton_log(result.info.get("trace", [])))
         flows = _flows_or_nan(layout, result)
         if flows is None:
             tr.flow_diff.append(float("nan"))
@@ -623,6 +644,12 @@ def run_water_bench(cfg: WaterBenchConfig) -> tuple[dict[str, Any], dict[str, An
                 "process"),
             "served_from_region_share": (
                 "parametric: share of agent answers that needed no change of the active set"),
+            "newton": (
+                "parametric per_step.newton: per MPC step, per Newton step the coupling "
+                "residual before it, the step t on its ray (1: the full Newton step), the "
+                "kinks of the summed dual on the traced ray and flat_rows, the coupling rows "
+                "without curvature in its Newton system (every coupled variable at a bound); "
+                "last, the residual where the solve stopped"),
             "lbfgs": f"stopped at max flow error < {FLOW_TOL} m3/h (report criterion)",
             "admm": f"stopped at scaled residuals <= {cfg.tol} or {cfg.admm_max_iterations} rounds",
             "warm_start": "parametric and lbfgs: previous step's multipliers shifted by one "

@@ -153,6 +153,42 @@ def plot_iterations_time(report: dict[str, Any], path: Path) -> Path:
     return path
 
 
+def plot_newton_convergence(report: dict[str, Any], path: Path) -> Path | None:
+    """Coupling residual and flat coupling rows along the Newton steps of every MPC step."""
+    newton = report["methods"].get("parametric", {}).get("per_step", {}).get("newton")
+    if not newton or not any(newton):
+        return None
+    fig, (res_ax, flat_ax) = plt.subplots(1, 2, figsize=(11, 4))
+    colors = plt.cm.viridis(np.linspace(0.0, 0.9, len(newton)))
+    for step, (log, color) in enumerate(zip(newton, colors, strict=True), start=1):
+        if not log:
+            continue
+        k = np.arange(1, len(log) + 1)
+        residual = np.array([max(e["residual"], 1e-300) for e in log])
+        full = np.array([abs(e.get("t", 0.0) - 1.0) <= 1e-6 for e in log])
+        label = f"step {step}" + (" (cold)" if step == 1 else "")
+        res_ax.semilogy(k, residual, color=color, label=label)
+        res_ax.semilogy(k[full], residual[full], "o", color=color, ms=4)
+        steps = [(i, e["flat_rows"]) for i, e in zip(k, log, strict=True) if "flat_rows" in e]
+        if steps:
+            flat_ax.plot(*zip(*steps, strict=True), color=color, label=label)
+    res_ax.set_title("coupling residual before each Newton step\n"
+                     "(dots: full steps, t = 1; last point: where the solve stopped)",
+                     fontsize=10)
+    res_ax.set_ylabel("max |sum M x - n|")
+    flat_ax.set_title("coupling rows without curvature")
+    flat_ax.set_ylabel("rows")
+    for ax in (res_ax, flat_ax):
+        ax.set_xlabel("Newton step")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    flat_ax.legend(fontsize=7)
+    fig.suptitle(f"{report['network']}, horizon {report['horizon']} h: parametric Newton steps")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def write_plots(report: dict[str, Any], raw: dict[str, Any], directory: str | Path) -> list[Path]:
     """All plots of one bench run into ``directory`` (created if missing)."""
     out = Path(directory)
@@ -161,6 +197,7 @@ def write_plots(report: dict[str, Any], raw: dict[str, Any], directory: str | Pa
         plot_flows(raw, out / "flows.png"),
         plot_closed_loop_flows(raw, out / "flows_closed_loop.png"),
         plot_iterations_time(report, out / "iterations_time.png"),
+        plot_newton_convergence(report, out / "newton_convergence.png"),
     ]
     return [p for p in paths if p is not None]
 
