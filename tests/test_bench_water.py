@@ -105,3 +105,32 @@ def test_medium_24h_step_on_a_degenerate_boundary_is_solved(capsys):
     param = json.loads(capsys.readouterr().out)["methods"]["parametric"]
     assert param["status"] == {"optimal": 10}
     assert max(param["per_step"]["iterations"]) < 100
+
+
+def test_the_timed_piqp_step_is_the_fastest_warm_instance(capsys, monkeypatch):
+    # A PIQP instance runs at one of two speeds fixed when it is created: the timed
+    # baseline of a step is the fastest of the warm instances, each solving that step.
+    from coordinator.baselines import centralized
+    from paracoord.bench import water
+
+    solve = centralized.WarmPIQP.solve
+    speeds: dict[int, float] = {}
+
+    def timed_solve(self, problem):
+        result = solve(self, problem)
+        if not self.scale_cost:
+            # 3.0, 1.0, 2.0, ... seconds: the second instance created is the fastest.
+            speeds.setdefault(id(self), (3.0, 1.0, 2.0)[len(speeds) % 3])
+            result.solve_time_s = speeds[id(self)]
+        return result
+
+    monkeypatch.setattr(centralized.WarmPIQP, "solve", timed_solve)
+    code = main([
+        "bench", "water", "--network", "dwn3", "--horizon", "4", "--steps", "2",
+        "--methods", "centralized", "--json", "--no-progress",
+    ])
+    assert code == 0
+    assert water.WARM_PIQP_INSTANCES >= 2
+    central = json.loads(capsys.readouterr().out)["methods"]["centralized"]
+    assert len(speeds) == water.WARM_PIQP_INSTANCES
+    assert central["per_step"]["time_s"] == [1.0, 1.0]

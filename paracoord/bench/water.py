@@ -71,6 +71,12 @@ DEFAULT_AGENTS = {"dwn3": 2, "medium": 4, "barcelona": 8}
 FLOW_TOL = 0.01
 #: Tolerance of the reference solution (PIQP) against which flows are compared.
 REFERENCE_TOL = 1e-12
+#: Warm PIQP instances kept across the loop; each step's timed baseline is the fastest.
+#: A PIQP instance runs at one of two speeds, fixed when it is created: on the 24 h
+#: Barcelona-size loop five instances fed the same steps took 0.43-0.54 s or 0.96-1.06 s
+#: per warm step, two of the five the slow one; one instance alone made the baseline a
+#: coin toss.
+WARM_PIQP_INSTANCES = 3
 
 CRITICAL_PATH_NOTE = (
     "model, not a measurement: in-process coordinator time plus the slowest agent of every "
@@ -385,8 +391,9 @@ class _StepRunner:
     Every method keeps its state across the steps, as an MPC deployment would: the
     distributed methods keep their agents (each step an in-place update of the
     vectors, then a solve warm-started from the previous multipliers), PIQP keeps
-    its setup (each step an update of the vectors, then a solve); a cold PIQP
-    (setup and solve) is timed too.
+    its setup (each step an update of the vectors, then a solve; the fastest of
+    ``WARM_PIQP_INSTANCES`` instances is the timed baseline); a cold PIQP (setup and
+    solve) is timed too.
     """
 
     def __init__(self, cfg: WaterBenchConfig, layout: MpcLayout, bar: tqdm) -> None:
@@ -398,7 +405,7 @@ class _StepRunner:
         self.warm: dict[str, np.ndarray] = {}
         self.transports: dict[str, TimedTransport] = {}
         self.pools: dict[str, ProcessPoolTransport] = {}
-        self.warm_piqp = WarmPIQP()
+        self.warm_piqp = [WarmPIQP() for _ in range(WARM_PIQP_INSTANCES)]
         self.warm_piqp_scaled = WarmPIQP(scale_cost=True)
         self.step = 0
 
@@ -430,7 +437,8 @@ class _StepRunner:
             raise RuntimeError(f"centralized MPC step {self.step}: {ref.status} {ref.message}")
         ref_flows = layout.flows(ref.x)
         cold = solve_centralized(problem, solver="piqp")
-        timed = self.warm_piqp.solve(problem)
+        timed = min((piqp.solve(problem) for piqp in self.warm_piqp),
+                    key=lambda r: (r.status != "optimal", r.solve_time_s))
         if timed.status != "optimal":
             timed = cold
         tr = self.traces["centralized"]
@@ -626,7 +634,9 @@ def run_water_bench(cfg: WaterBenchConfig) -> tuple[dict[str, Any], dict[str, An
             ),
             "centralized": (
                 "PIQP at its default tolerance (1e-9), the timed baseline: set up once, then "
-                "every step an update of its vectors and a solve (time_s); cold_time_s: set "
+                "every step an update of its vectors and a solve (time_s: the fastest of "
+                f"{WARM_PIQP_INSTANCES} instances kept so, as an instance runs at one of two "
+                "speeds fixed when it is created); cold_time_s: set "
                 "up and solved every step; scaled_cost_time_s: warm as time_s, with PIQP's "
                 "cost scaling (preconditioner_scale_cost), faster on some networks (EPANET "
                 "ky12), slower on others (Net6)"),
