@@ -194,6 +194,47 @@ def test_a_lost_server_ends_the_wait_of_a_request_with_retries(buses):
         release.set()
 
 
+def test_workers_serve_requests_at_the_same_time(buses):
+    server, client = buses
+    key = f"paracoord/{unique()}/agent/a/solve"
+    both = threading.Barrier(2, timeout=5.0)
+
+    def handler(payload: bytes) -> bytes:
+        if payload != b"ping":
+            both.wait()  # returns only once a second worker has the other request
+        return payload
+
+    _serve_ready(server, client, key, handler, workers=2)
+    pending = [client.request_async(key, f"r{i}".encode(), 10.0) for i in range(2)]
+    assert sorted(p.result() for p in pending) == [b"r0", b"r1"]
+
+
+def test_closing_a_server_drops_its_queued_requests(buses):
+    server, client = buses
+    key = f"paracoord/{unique()}/agent/a/solve"
+    started, release = threading.Event(), threading.Event()
+
+    def handler(payload: bytes) -> bytes:
+        if payload == b"first":
+            started.set()
+            release.wait(10.0)
+        return payload
+
+    decl = _serve_ready(server, client, key, handler)
+    first = client.request_async(key, b"first", 30.0)
+    assert started.wait(5.0)
+    queued = [client.request_async(key, f"q{i}".encode(), 30.0) for i in range(3)]
+    time.sleep(0.2)  # the queued requests reach the server
+    threading.Timer(0.3, release.set).start()
+    decl.close()  # waits for the running handler, drops what is queued
+    assert first.result() == b"first"
+    t0 = time.monotonic()
+    for pending in queued:
+        with pytest.raises(BusError):
+            pending.result()
+    assert time.monotonic() - t0 < 5.0, "queued requests waited for their timeout"
+
+
 def test_handler_error_is_remote_error(buses):
     server, client = buses
     key = f"paracoord/{unique()}/err"

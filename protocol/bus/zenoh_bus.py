@@ -7,9 +7,10 @@ Rules kept here (see the Zenoh pitfalls in the design notes):
 * every :class:`zenoh.Query` is dropped after its reply (``with query:``),
   also when the handler fails or the bus closes with queries still queued;
 * handlers run on the bus's own worker threads, never on Zenoh's threads;
-* a requester reads its replies from a Zenoh FIFO channel itself (a Python
-  callback on a Zenoh thread costs a GIL hand-off; a ring channel loses the
-  replies still queued when the query ends);
+* a requester reads its replies, and a server's threads their queries, from a
+  Zenoh FIFO channel themselves (a Python callback on a Zenoh thread costs a
+  GIL hand-off; a ring channel loses the replies still queued when the query
+  ends);
 * multicast scouting is off unless asked for, endpoints are explicit;
 * waits are interruptible by Ctrl-C (zenoh-python checks signals while a
   channel blocks), with a deadline of our own on top of Zenoh's query timeout
@@ -47,7 +48,6 @@ from protocol.bus.base import (
     PendingReply,
     RemoteError,
     SampleCallback,
-    WorkerPool,
     _safe_call,
 )
 from protocol.qos import QoS
@@ -62,6 +62,10 @@ _ERR_PREFIX = b"paracoord-remote-error: "
 _GRACE_S = 2.0
 #: Replies of one query held until read (more than one only for a wildcard or an error).
 _REPLY_CAPACITY = 64
+#: Queries held for a server's threads; beyond it Zenoh's receiving thread waits.
+_QUERY_CAPACITY = 1024
+#: Seconds :meth:`ZenohBus.serve`'s close waits for handlers still running.
+_CLOSE_WAIT_S = 5.0
 #: Step of a wait shorter than the request's deadline (a full wait blocks instead).
 _SHORT_POLL_S = 0.001
 
@@ -330,22 +334,45 @@ class ZenohBus(DeclarationTracker, Bus):
                 except Exception as exc:  # the session closed meanwhile
                     log.debug("reply on %s failed: %s", key, exc)
 
-        def discard(query: Any) -> None:
-            with contextlib.suppress(Exception):
-                query.drop()
-
-        pool = WorkerPool(f"serve-{key}", workers, run, discard)
         try:
+            # Our threads read the queries from a Zenoh FIFO channel themselves, as a
+            # requester reads its replies: a Python callback on Zenoh's thread would take
+            # the GIL only to hand the query over to a worker.
             queryable = self._session.declare_queryable(
-                key, zenoh.handlers.Callback(pool.submit), complete=True)
+                key, zenoh.handlers.FifoChannel(_QUERY_CAPACITY), complete=True)
         except Exception as exc:
-            pool.close()
             raise BusError(f"cannot serve {key!r}: {exc}") from exc
+        # Readers block on the channel's handler, not on the queryable: a thread blocked in
+        # Queryable.recv holds it borrowed, and undeclare from another thread would fail.
+        channel = queryable.handler
+        stopping = threading.Event()
+
+        def loop() -> None:
+            while True:
+                try:
+                    query = channel.recv()
+                except zenoh.ZError:  # undeclared: the channel is closed and empty
+                    return
+                if stopping.is_set():
+                    with contextlib.suppress(Exception):
+                        query.drop()
+                    continue
+                _safe_call(run, query)
+
+        readers = [threading.Thread(target=loop, name=f"serve-{key}-{i}", daemon=True)
+                   for i in range(max(1, workers))]
+        for reader in readers:
+            reader.start()
 
         def close() -> None:
+            stopping.set()
             with contextlib.suppress(Exception):
                 queryable.undeclare()
-            pool.close()
+            current = threading.current_thread()
+            deadline = time.monotonic() + _CLOSE_WAIT_S
+            for reader in readers:
+                if reader is not current:
+                    reader.join(max(0.0, deadline - time.monotonic()))
 
         return self._track(Declaration(close))
 
