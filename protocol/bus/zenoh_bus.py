@@ -63,7 +63,7 @@ _GRACE_S = 2.0
 #: Replies of one query held until read (more than one only for a wildcard or an error).
 _REPLY_CAPACITY = 64
 #: Queries held for a server's threads; beyond it Zenoh's receiving thread waits.
-_QUERY_CAPACITY = 1024
+_QUERY_CAPACITY = 4096
 #: Seconds :meth:`ZenohBus.serve`'s close waits for handlers still running.
 _CLOSE_WAIT_S = 5.0
 #: Step of a wait shorter than the request's deadline (a full wait blocks instead).
