@@ -360,6 +360,16 @@ def _safe_call(fn: Callable[..., Any], *args: Any) -> None:
         log.exception("bus callback failed")
 
 
+def join_threads(threads: list[threading.Thread], timeout: float) -> None:
+    """Join ``threads`` within ``timeout`` seconds in all, skipping the calling thread (a
+    handler that closes its own server or pool)."""
+    current = threading.current_thread()
+    deadline = time.monotonic() + timeout
+    for t in threads:
+        if t is not current:
+            t.join(max(0.0, deadline - time.monotonic()))
+
+
 class WorkerPool:
     """Worker threads that process queued items; unprocessed items are discarded on close.
 
@@ -422,11 +432,7 @@ class WorkerPool:
         for item in leftovers:
             if item is not self._STOP and self._discard is not None:
                 _safe_call(self._discard, item)
-        current = threading.current_thread()
-        deadline = time.monotonic() + timeout
-        for t in self._threads:
-            if t is not current:
-                t.join(max(0.0, deadline - time.monotonic()))
+        join_threads(self._threads, timeout)
 
 
 class ReplyCache:

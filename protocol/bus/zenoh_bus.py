@@ -49,6 +49,7 @@ from protocol.bus.base import (
     RemoteError,
     SampleCallback,
     _safe_call,
+    join_threads,
 )
 from protocol.qos import QoS
 
@@ -368,11 +369,7 @@ class ZenohBus(DeclarationTracker, Bus):
             stopping.set()
             with contextlib.suppress(Exception):
                 queryable.undeclare()
-            current = threading.current_thread()
-            deadline = time.monotonic() + _CLOSE_WAIT_S
-            for reader in readers:
-                if reader is not current:
-                    reader.join(max(0.0, deadline - time.monotonic()))
+            join_threads(readers, _CLOSE_WAIT_S)
 
         return self._track(Declaration(close))
 
