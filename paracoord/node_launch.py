@@ -37,8 +37,8 @@ def start_router(group: ProcessGroup, endpoint: str, deployment: str,
 
 
 def start_roles(group: ProcessGroup, factory: str, roles: dict[str, dict[str, Any]],
-                base: dict[str, Any], t0: float, deployment: str, endpoint: str
-                ) -> dict[str, Child]:
+                base: dict[str, Any], t0: float, deployment: str, endpoint: str,
+                status_period_s: float | None = None) -> dict[str, Child]:
     """Start one node process per role, with ``{**base, **role, "t0": t0}`` as parameters.
 
     Parameters
@@ -55,6 +55,8 @@ def start_roles(group: ProcessGroup, factory: str, roles: dict[str, dict[str, An
         Unix time of scenario time 0.
     deployment, endpoint : str
         Deployment and router endpoint.
+    status_period_s : float, optional
+        Least time between two heartbeats of a node (the processes' default if ``None``).
 
     Returns
     -------
@@ -62,11 +64,12 @@ def start_roles(group: ProcessGroup, factory: str, roles: dict[str, dict[str, An
         Process name -> started child.
     """
     children = {}
+    period = [] if status_period_s is None else ["--status-period", repr(status_period_s)]
     for name, extra in roles.items():
         params = {**base, **extra, "t0": t0}
         children[name] = group.start(name, child_argv(
             "node", factory, "--params", json.dumps(params), "--deployment", deployment,
-            "--connect", endpoint, "--parent-pid", str(os.getpid())))
+            "--connect", endpoint, "--parent-pid", str(os.getpid()), *period))
     return children
 
 

@@ -11,13 +11,18 @@ age is measured from its own time.
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field
 
 from protocol.samples import Payload
 
-__all__ = ["Heartbeat", "InputStatus"]
+__all__ = ["TIMING_RECORD_WINDOW", "Heartbeat", "InputStatus", "TimingFault"]
 
 FieldValue = str | int | float | bool | list[str] | None
+
+#: Timing faults a heartbeat lists at most (the newest; 64 encode in about 0.3 ms).
+TIMING_RECORD_WINDOW = 64
 
 
 class InputStatus(BaseModel):
@@ -47,6 +52,12 @@ class InputStatus(BaseModel):
         When the current (or last) staleness was detected.
     stale_events : int
         How often the input went stale.
+    late : int
+        Samples that arrived after a release that, in a lock-step run, would have
+        read them (stamped before that release's time).
+    read_ahead : int
+        Releases that read a sample stamped after their own time (a release that
+        ran late and saw a sample a lock-step run would not have shown it).
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -63,6 +74,42 @@ class InputStatus(BaseModel):
     stale: bool = False
     stale_detected_t: float | None = None
     stale_events: int = 0
+    late: int = 0
+    read_ahead: int = 0
+
+
+class TimingFault(BaseModel):
+    """One way in which a node's inputs differed from a lock-step run's.
+
+    Attributes
+    ----------
+    kind : {"late", "lost", "missed", "read_ahead"}
+        ``late``: a sample arrived after a release stamped later than it;
+        ``lost``: samples of one source between two received ones never came,
+        while a release that may have wanted them ran; ``missed``: a release was
+        skipped; ``read_ahead``: a release read a sample stamped after its own
+        time (this one cannot be replayed in lock-step).
+    release_t : float
+        The first release concerned.
+    port, source : str or None
+        Input port and publisher (``late``, ``lost``).
+    t : float or None
+        ``late``: the sample's stamp; ``lost``: the stamp of the last sample
+        received before the loss.
+    until_t : float or None
+        ``late``: the release from which the sample was seen (``None``: never,
+        a newer one came first or the node stopped); ``lost``: the stamp of the
+        first sample received after the loss.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["late", "lost", "missed", "read_ahead"]
+    release_t: float
+    port: str | None = None
+    source: str | None = None
+    t: float | None = None
+    until_t: float | None = None
 
 
 class Heartbeat(Payload):
@@ -83,6 +130,20 @@ class Heartbeat(Payload):
         releases skipped because of that (never skipped silently).
     max_step_s, mean_step_s : float
         Step times.
+    timing_faults : int
+        Releases whose inputs may differ from a lock-step run's: a missed
+        release, a late sample, a sample read ahead, a sample lost in between
+        (from the node's ``timing_from_s`` on).
+    first_timing_fault_t : float or None
+        Time of the earliest of those releases: up to it, the node saw what a
+        lock-step run of the same nodes would have shown it.
+    timing_record : list of TimingFault
+        The newest timing faults (at most :data:`TIMING_RECORD_WINDOW`): an
+        observer that merges the windows of successive heartbeats
+        (:class:`runtime.replay.TimingRecords`) has every fault as long as it
+        misses no more than a window's worth, and can replay the run in lock-step.
+    timing_record_start : int
+        Number of the first listed fault among all the node recorded (from 0).
     inputs : list of InputStatus
         One entry per input port.
     fields : dict
@@ -100,5 +161,9 @@ class Heartbeat(Payload):
     missed: int = 0
     max_step_s: float = 0.0
     mean_step_s: float = 0.0
+    timing_faults: int = 0
+    first_timing_fault_t: float | None = None
+    timing_record: list[TimingFault] = Field(default_factory=list)
+    timing_record_start: int = 0
     inputs: list[InputStatus] = Field(default_factory=list)
     fields: dict[str, FieldValue] = Field(default_factory=dict)

@@ -8,6 +8,14 @@
   handed to the node), its sequence number is checked per source (gaps counted,
   an old or repeated sample ignored and counted as reordered) and its age on
   arrival measured from its own time;
+* releases whose inputs may differ from what a lock-step run of the same nodes
+  would have shown them are counted as timing faults, with the earliest one's
+  time: a sample that arrived after a release stamped later than it (late), a
+  release that read a sample stamped after its own time (read ahead), a sample
+  lost while a release that wanted it ran, a missed release. A wall-time run
+  with none of these equals the lock-step run; the heartbeat lists them, and a
+  lock-step host given that list as a :class:`~runtime.replay.TimingReplay`
+  sees what the wall-time node saw;
 * :meth:`release` runs ``step`` on a snapshot of the newest samples and
   publishes each output stamped with the release time and a per-topic sequence
   number, in the topic's traffic class;
@@ -25,6 +33,7 @@ No numerics here, and no scheduling: runners decide when to release and watch.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import socket
 import threading
@@ -38,13 +47,17 @@ from protocol.bus.base import Bus, Declaration, close_all
 from protocol.codec import CodecLimits, ProtocolError
 from protocol.qos import TELEMETRY
 from protocol.samples import Sample, decode_sample, encode_sample
-from protocol.status import Heartbeat, InputStatus
+from protocol.status import TIMING_RECORD_WINDOW, Heartbeat, InputStatus, TimingFault
 from runtime.clock import Clock
 from runtime.node import Inputs, Node
+from runtime.replay import TimingReplay
 
 __all__ = ["NodeEvent", "NodeHost", "StepStats"]
 
 log = logging.getLogger("paracoord.node")
+
+#: Timing faults a host keeps at most (beyond, they are counted only).
+MAX_RECORDED_FAULTS = 50_000
 
 
 @dataclass(frozen=True)
@@ -86,6 +99,8 @@ class StepStats:
     failures: int = 0
     total_step_s: float = 0.0
     max_step_s: float = 0.0
+    timing_faults: int = 0
+    first_timing_fault_t: float | None = None
 
 
 @dataclass
@@ -94,6 +109,7 @@ class _Port:
     topic: Any
     newest: Sample[Any] | None = None
     last_seq: dict[str, int] = field(default_factory=dict)
+    last_t: dict[str, float] = field(default_factory=dict)
     status: InputStatus = field(default_factory=lambda: InputStatus(port="", topic=""))
 
 
@@ -118,12 +134,15 @@ class NodeHost:
         Least time between two heartbeats (``None``: no heartbeat).
     on_event : callable, optional
         Called with every :class:`NodeEvent` (on the thread that noticed it).
+    replay : TimingReplay, optional
+        Timing faults of a wall-time run to reproduce (lock-step hosts only).
     """
 
     def __init__(self, node: Node, bus: Bus, deployment: str, clock: Clock, *,
                  limits: CodecLimits | None = None, announce: bool = True,
                  status_period_s: float | None = 1.0,
-                 on_event: Callable[[NodeEvent], None] | None = None) -> None:
+                 on_event: Callable[[NodeEvent], None] | None = None,
+                 replay: TimingReplay | None = None) -> None:
         self.node = node
         self.bus = bus
         self.deployment = keys.check_name(deployment, "deployment")
@@ -145,6 +164,12 @@ class NodeHost:
         self._host = socket.gethostname()
         self._decls: list[Declaration] = []
         self.started = False
+        #: Time of the newest release whose inputs were taken.
+        self._released_t: float | None = None
+        self._record: list[TimingFault] = []
+        self._unseen: list[int] = []  # late samples (record indices) not yet released
+        self._replay = replay
+        self._held: list[tuple[float, str, Sample[Any]]] = []
         try:
             for port, topic in node.inputs.items():
                 self._decls.append(bus.subscribe(
@@ -169,6 +194,17 @@ class NodeHost:
             log.warning("node %s: rejected a sample on %s: %s", self.node.name,
                         port.topic.name, exc)
             return
+        if self._replay is not None:
+            intercepted, visible = self._replay.intercept(port_name, sample.source, sample.t)
+            if intercepted:
+                if visible is not None:
+                    with self._lock:
+                        self._held.append((visible, port_name, sample))
+                return
+        self._accept(port_name, sample)
+
+    def _accept(self, port_name: str, sample: Sample[Any]) -> None:
+        port = self._ports[port_name]
         now = self.clock.now()
         fresh_again = False
         with self._lock:
@@ -177,12 +213,29 @@ class NodeHost:
             if last is not None and sample.seq <= last:
                 st.reordered += 1
                 return
-            if last is not None:
+            released = self._released_t
+            if last is not None and sample.seq > last + 1:
                 st.gaps += sample.seq - last - 1
+                before = port.last_t[sample.source]
+                if released is not None and released > before:
+                    # A release since the previous sample may have wanted a lost one.
+                    self._timing_fault(TimingFault(
+                        kind="lost", release_t=self._release_after(before), port=port_name,
+                        source=sample.source, t=before, until_t=sample.t))
             port.last_seq[sample.source] = sample.seq
+            port.last_t[sample.source] = sample.t
+            late = released is not None and sample.t < released
+            index = None
+            if late:
+                st.late += 1
+                index = self._timing_fault(TimingFault(
+                    kind="late", release_t=self._release_after(sample.t), port=port_name,
+                    source=sample.source, t=sample.t))
             if port.newest is not None and sample.t < port.newest.t:
                 st.reordered += 1  # another source's older sample: keep the newest
                 return
+            if late and index is not None:
+                self._unseen.append(index)
             port.newest = sample
             st.received += 1
             st.last_t = sample.t
@@ -196,6 +249,53 @@ class NodeHost:
         if fresh_again:
             self._event(NodeEvent(now, self.node.name, "fresh", port_name, sample.source,
                                   f"sample {sample.seq} at t={sample.t:.3f}"))
+
+    def timing_record(self) -> list[TimingFault]:
+        """Every timing fault recorded so far (the heartbeat lists only the newest)."""
+        with self._lock:
+            return list(self._record)
+
+    def _release_after(self, t: float) -> float:
+        """The node's first release time after ``t``."""
+        node = self.node
+        return node.release_time(math.floor((t - node.phase_s) / node.period_s) + 1)
+
+    def _timing_fault(self, fault: TimingFault) -> int | None:
+        """Count and list (under the lock) a release whose inputs may differ from
+        lock-step's; the fault's index in the record (``None`` if not listed)."""
+        t = fault.release_t
+        if t < self.node.timing_from_s:
+            return None
+        s = self.stats
+        s.timing_faults += 1
+        if s.first_timing_fault_t is None or t < s.first_timing_fault_t:
+            s.first_timing_fault_t = t
+        if len(self._record) >= MAX_RECORDED_FAULTS:
+            return None
+        self._record.append(fault)
+        return len(self._record) - 1
+
+    def _take_inputs(self, t: float) -> Inputs:
+        """The inputs of the release at ``t``, checked for samples stamped after it."""
+        with self._lock:
+            due = t + (self._replay.tolerance_s if self._replay is not None else 0.0)
+            held = sorted((h for h in self._held if h[0] <= due), key=lambda h: h[2].t)
+            self._held = [h for h in self._held if h[0] > due]
+        for _, port_name, sample in held:  # replay: the late samples this release saw
+            self._accept(port_name, sample)
+        with self._lock:
+            for i in self._unseen:
+                self._record[i] = self._record[i].model_copy(update={"until_t": t})
+            self._unseen.clear()
+            for name, port in self._ports.items():
+                if port.newest is not None and port.newest.t > t:
+                    port.status.read_ahead += 1
+                    self._timing_fault(TimingFault(kind="read_ahead", release_t=t, port=name,
+                                                   source=port.newest.source,
+                                                   t=port.newest.t))
+            if self._released_t is None or t > self._released_t:
+                self._released_t = t
+            return self._inputs(t)
 
     def _bound(self, port: _Port) -> float | None:
         newest = port.newest
@@ -225,8 +325,11 @@ class NodeHost:
     def snapshot(self, t: float) -> Inputs:
         """The inputs as the node would see them at ``t``."""
         with self._lock:
-            samples = {name: port.newest for name, port in self._ports.items()}
-            stale = {name: port.status.stale for name, port in self._ports.items()}
+            return self._inputs(t)
+
+    def _inputs(self, t: float) -> Inputs:
+        samples = {name: port.newest for name, port in self._ports.items()}
+        stale = {name: port.status.stale for name, port in self._ports.items()}
         return Inputs(t, samples, stale)
 
     # -- releases ------------------------------------------------------------------------
@@ -237,10 +340,14 @@ class NodeHost:
         A failing step is logged, counted and reported as an event; it never
         stops the host.
         """
+        if self._replay is not None and self._replay.skips(t):
+            with self._lock:
+                self.stats.missed += 1
+            return True
         if not self.started:
             self.node.start(t)
             self.started = True
-        inputs = self.snapshot(t)
+        inputs = self._take_inputs(t)
         t0 = time.perf_counter()
         try:
             outputs = self.node.step(t, inputs)
@@ -281,8 +388,12 @@ class NodeHost:
     def skipped(self, t: float, missed: int, overrun: bool) -> None:
         """Record ``missed`` releases skipped at ``t``: an overrun (the previous step was
         still running) or a late scheduler (the process was paused or starved)."""
-        self.stats.missed += missed
-        self.stats.overruns += overrun
+        with self._lock:
+            self.stats.missed += missed
+            self.stats.overruns += overrun
+            for i in range(missed):
+                self._timing_fault(TimingFault(kind="missed",
+                                               release_t=t + i * self.node.period_s))
         what = "overran" if overrun else "was late"
         if self.stats.missed == missed or self.stats.missed % 10 < missed:
             log.warning("node %s: release at t=%.3f %s (%d overruns, %d releases missed so "
@@ -296,6 +407,9 @@ class NodeHost:
         """The current status."""
         with self._lock:
             inputs = [port.status.model_copy() for port in self._ports.values()]
+            faults, first_fault = self.stats.timing_faults, self.stats.first_timing_fault_t
+            start = max(0, len(self._record) - TIMING_RECORD_WINDOW)
+            window = self._record[start:]
         s = self.stats
         fields = {k: v for k, v in self.node.status_fields().items()}
         fields.setdefault("failures", s.failures)
@@ -304,7 +418,8 @@ class NodeHost:
             uptime_s=time.monotonic() - self._started_wall, period_s=self.node.period_s,
             steps=s.steps, overruns=s.overruns, missed=s.missed, max_step_s=s.max_step_s,
             mean_step_s=s.total_step_s / s.steps if s.steps else 0.0, inputs=inputs,
-            fields=fields,
+            fields=fields, timing_faults=faults, first_timing_fault_t=first_fault,
+            timing_record=window, timing_record_start=start,
         )
 
     def _maybe_publish_status(self, t: float) -> None:

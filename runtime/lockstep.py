@@ -17,7 +17,7 @@ that coincide in exact arithmetic (``3 * 0.25`` and ``0.75``) coincide here too.
 from __future__ import annotations
 
 import heapq
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,6 +26,7 @@ from protocol.codec import CodecLimits
 from runtime.clock import SimulatedClock
 from runtime.host import NodeEvent, NodeHost
 from runtime.node import Node
+from runtime.replay import TimingReplay
 
 __all__ = ["LockstepResult", "LockstepRunner", "RecordedSample"]
 
@@ -84,11 +85,15 @@ class LockstepRunner:
         Decode limits.
     t0 : float
         Start time.
+    replay : mapping of str to TimingReplay, optional
+        Node name -> the timing faults of a wall-time run to reproduce
+        (:mod:`runtime.replay`).
     """
 
     def __init__(self, nodes: Sequence[Node], deployment: str = "lockstep", *,
                  watch_period_s: float | None = None, status_period_s: float | None = None,
-                 limits: CodecLimits | None = None, t0: float = 0.0) -> None:
+                 limits: CodecLimits | None = None, t0: float = 0.0,
+                 replay: Mapping[str, TimingReplay] | None = None) -> None:
         names = [n.name for n in nodes]
         if len(set(names)) != len(names):
             raise ValueError(f"node names must be unique, got {names}")
@@ -102,7 +107,8 @@ class LockstepRunner:
         self._recorder.subscribe(f"paracoord/{deployment}/topic/**", self._record)
         self.hosts = [NodeHost(n, self.network.bus(), deployment, self.clock, limits=limits,
                                status_period_s=status_period_s,
-                               on_event=self.result.events.append) for n in self.nodes]
+                               on_event=self.result.events.append,
+                               replay=(replay or {}).get(n.name)) for n in self.nodes]
         self.result.hosts = {h.node.name: h for h in self.hosts}
         shortest = min(n.period_s for n in self.nodes)
         self.watch_period_s = watch_period_s or shortest / 4

@@ -137,6 +137,10 @@ class Node(ABC):
         Port name -> topic read / written.
     kind : str, optional
         Overrides the class's :attr:`kind` for this instance.
+    timing_from_s : float
+        Release time from which the host records timing faults (releases whose
+        inputs may differ from a lock-step run's); before it, while a distributed
+        run waits for its start, inputs may come and go without harm.
     """
 
     #: Kind of node (:data:`protocol.keys.NODE_KINDS`); a subclass sets its own.
@@ -144,14 +148,15 @@ class Node(ABC):
 
     def __init__(self, name: str, period_s: float, phase_s: float = 0.0,
                  stale_after: float = 1.5, *, inputs: Mapping[str, Topic[Any]] | None = None,
-                 outputs: Mapping[str, Topic[Any]] | None = None, kind: str | None = None
-                 ) -> None:
+                 outputs: Mapping[str, Topic[Any]] | None = None, kind: str | None = None,
+                 timing_from_s: float = -math.inf) -> None:
         self.name = name
         if kind is not None:
             self.kind = kind
         self.period_s = float(period_s)
         self.phase_s = float(phase_s)
         self.stale_after = float(stale_after)
+        self.timing_from_s = float(timing_from_s)
         #: Input ports: port name -> topic.
         self.inputs: dict[str, Topic[Any]] = dict(inputs or {})
         #: Output ports: port name -> topic.

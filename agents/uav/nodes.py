@@ -47,6 +47,7 @@ from protocol.qos import SETPOINT, STATE
 from protocol.samples import Payload, Vector, decode_sample
 from runtime.lockstep import LockstepRunner
 from runtime.node import Inputs, Node, Topic
+from runtime.replay import TimingReplay
 
 __all__ = ["PLANNERS", "CentralPlanner", "HybridPlanner", "PotentialPlanner", "Stabilizer",
            "UavResult", "UavSimulator", "make_nodes", "simulate", "topic"]
@@ -90,7 +91,8 @@ class UavSimulator(Node):
         super().__init__(name, period, tb.phase(0.0, period),
                          inputs={f"voltage.{v}": Topic(topic("voltage", v), Vector, SETPOINT)
                                  for v in sc.names},
-                         outputs={f"state.{v}": _state_topic(v) for v in sc.names})
+                         outputs={f"state.{v}": _state_topic(v) for v in sc.names},
+                         timing_from_s=tb.t0)
 
     def step(self, t: float, inputs: Inputs) -> Mapping[str, Payload]:
         ts = self.tb.scenario_time(t)
@@ -134,7 +136,8 @@ class Stabilizer(Node):
         super().__init__(f"lmpc-{vehicle}", period, tb.phase(0.5 * T_S, period),
                          inputs={"state": _state_topic(vehicle),
                                  "setpoint": Topic(topic("setpoint", vehicle), Vector, SETPOINT)},
-                         outputs={"voltage": Topic(topic("voltage", vehicle), Vector, SETPOINT)})
+                         outputs={"voltage": Topic(topic("voltage", vehicle), Vector, SETPOINT)},
+                         timing_from_s=tb.t0)
 
     def step(self, t: float, inputs: Inputs) -> Mapping[str, Payload]:
         ts = _grid(self.tb.scenario_time(t) - 0.5 * T_S)
@@ -164,11 +167,19 @@ def _time_fields(times: list[float]) -> dict[str, Any]:
             "solve_max_ms": 1e3 * float(np.max(times))}
 
 
+def _time_limited(sol: hybrid.HybridSolution, params: hybrid.HybridParams) -> bool:
+    """Whether the solve may have been cut by its time limit (it took nearly as long)."""
+    return params.time_limit > 0 and sol.time_s >= 0.95 * params.time_limit
+
+
 class _PlannerBase(Node):
     kind = "planner"
 
     def status_fields(self) -> dict[str, Any]:
-        return _time_fields(self.times)
+        # A solve stopped by its time limit depends on the wall clock: a lock-step replay
+        # of the run is exact only before it.
+        bound = [st["t"] for st in self.stats if st.get("time_limited")]
+        return {**_time_fields(self.times), "first_time_limited_s": min(bound, default=None)}
 
     def __init__(self, sc: Scenario, name: str, outputs: Mapping[str, Topic[Any]],
                  timebase: Timebase | None) -> None:
@@ -180,7 +191,7 @@ class _PlannerBase(Node):
         self.stats: list[dict[str, Any]] = []
         super().__init__(name, period, tb.phase(0.25 * T_S, period),
                          inputs={f"state.{v}": _state_topic(v) for v in sc.names},
-                         outputs=outputs)
+                         outputs=outputs, timing_from_s=tb.t0)
 
     def scenario_time(self, t: float) -> float:
         return _grid(self.tb.scenario_time(t) - 0.25 * T_S)
@@ -269,7 +280,7 @@ class HybridPlanner(_VehiclePlanner):
         sol = hybrid.solve(prob, self.params)
         self.times.append(time.perf_counter() - t0)
         self.stats.append({"t": self.scenario_time(t), "status": sol.status, "n_bin": sol.n_bin,
-                           "nodes": sol.nodes})
+                           "nodes": sol.nodes, "time_limited": _time_limited(sol, self.params)})
         self._plan = sol.dR
         self._r = sol.r[0].copy()
         return {"setpoint": Vector(values=self._r.copy())}
@@ -330,7 +341,8 @@ class CentralPlanner(_PlannerBase):
         sol = hybrid.solve(prob, self.params)
         self.times.append(time.perf_counter() - t0)
         self.stats.append({"t": ts, "status": sol.status, "n_bin": sol.n_bin,
-                           "nodes": sol.nodes, "pairs_added": sol.pairs_added})
+                           "nodes": sol.nodes, "pairs_added": sol.pairs_added,
+                           "time_limited": _time_limited(sol, self.params)})
         self._plan = (flying, sol.dR)
         out = {}
         for v in flying:
@@ -468,7 +480,8 @@ def hold_series(t_src: np.ndarray, v_src: np.ndarray, t: np.ndarray, default: np
 def simulate(sc: Scenario, planner: str, duration: float | None = None, *,
              stop: Mapping[str, float] | None = None,
              progress: Callable[[float], None] | None = None,
-             chunk_s: float = 10.0) -> UavResult:
+             chunk_s: float = 10.0,
+             replay: Mapping[str, TimingReplay] | None = None) -> UavResult:
     """Run the formation's nodes in lock-step simulated time on the in-process bus.
 
     Parameters
@@ -484,6 +497,9 @@ def simulate(sc: Scenario, planner: str, duration: float | None = None, *,
         Called with the simulated time reached after every chunk.
     chunk_s : float
         Simulated seconds between progress calls.
+    replay : mapping, optional
+        Node name -> timing faults of a wall-time run to reproduce (the bus run
+        of the same nodes, :func:`paracoord.commands.uav_bus.run_bus`).
 
     Raises
     ------
@@ -494,7 +510,7 @@ def simulate(sc: Scenario, planner: str, duration: float | None = None, *,
     nodes = [*plant_nodes(sc, planner), *planner_nodes(sc, planner)]
     deployment = "uav-lockstep"
     w0 = time.perf_counter()
-    with LockstepRunner(nodes, deployment, watch_period_s=T_S) as runner:
+    with LockstepRunner(nodes, deployment, watch_period_s=T_S, replay=replay) as runner:
         for name, t_stop in (stop or {}).items():
             runner.stop_node_at(name, t_stop)
         t = 0.0

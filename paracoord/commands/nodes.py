@@ -53,6 +53,7 @@ def _list(args: argparse.Namespace) -> int:
                              "period_s": None if hb is None else hb.value.period_s,
                              "steps": None if hb is None else hb.value.steps,
                              "overruns": None if hb is None else hb.value.overruns,
+                             "timing_faults": None if hb is None else hb.value.timing_faults,
                              "stale_inputs": [] if hb is None else
                              [i.port for i in hb.value.inputs if i.stale]})
             beats.close()
@@ -63,12 +64,13 @@ def _list(args: argparse.Namespace) -> int:
         print(json.dumps({"deployment": args.deployment, "nodes": rows}))
     else:
         print(f"{'kind':<12} {'id':<20} {'period':>8} {'steps':>7} {'overruns':>8} "
-              f"{'heartbeat':>10}  stale inputs")
+              f"{'timing':>7} {'heartbeat':>10}  stale inputs")
         for r in rows:
             age = "-" if r["heartbeat_age_s"] is None else f"{r['heartbeat_age_s']:.1f} s"
             period = "-" if r["period_s"] is None else f"{r['period_s']:g} s"
             print(f"{r['kind']:<12} {r['id']:<20} {period:>8} {r['steps'] or '-':>7} "
-                  f"{r['overruns'] if r['overruns'] is not None else '-':>8} {age:>10}  "
+                  f"{r['overruns'] if r['overruns'] is not None else '-':>8} "
+                  f"{r['timing_faults'] if r['timing_faults'] is not None else '-':>7} {age:>10}  "
                   f"{','.join(r['stale_inputs']) or '-'}")
     return EXIT_OK
 

@@ -144,7 +144,23 @@ def _simulate(args: argparse.Namespace) -> int:
               f"obstacles {out['min_distance_obstacles']:.3f} m; linear MPC "
               f"{t['linear_mean']:.3f} ms mean; planner {t['hybrid_mean']:.3f} ms mean; "
               f"{out['speed_vs_real_time']:.1f}x real time")
+        if "lockstep_compare" in out:
+            print(compare_line(out))
     return EXIT_OK
+
+
+def compare_line(out: dict[str, Any]) -> str:
+    """One line on how the bus run compares with lock-step and with its replay."""
+    lc, rc = out["lockstep_compare"], out["replay_compare"]
+    fault = out["timing"]["first_fault_s"]
+    first = "no timing fault" if fault is None else f"first timing fault at {fault:.3f} s"
+    until = "the whole run" if rc["exact_until_s"] is None else \
+        f"{rc['steps_compared']} steps (up to {rc['exact_until_s']:.3f} s)"
+    return (f"bus against lock-step: max position difference "
+            f"{lc['max_abs_position_diff_m']:.3g} m ({first}; "
+            f"{lc['max_abs_position_diff_before_fault_m']:.3g} m before it); against the "
+            f"lock-step replay of its {rc['faults_replayed']} timing faults: "
+            f"{rc['max_abs_position_diff_m']:.3g} m over {until}")
 
 
 def register(subparsers: Any) -> None:

@@ -10,11 +10,20 @@ instants of the lock-step run. An observer here records every sample and
 heartbeat; optionally one planner process is SIGKILLed mid-run (its vehicle
 then holds its last set-point). With ``compare`` the same nodes also run in
 lock-step here (the killed node stopped after the releases it made) and the
-trajectories are compared.
+trajectories are compared: over every step, and over the steps before the first
+timing fault that a node reported (a late or lost sample, a late or missed
+release; see :mod:`runtime.host`), up to which the bus run must equal the
+lock-step run exactly. The nodes' heartbeats list those faults; a second
+lock-step run replays them (:mod:`runtime.replay`: late samples held back until
+the release that saw them, lost ones dropped, missed releases skipped) and must
+equal the bus run over the whole run, up to the first fault that cannot be
+replayed (a sample read ahead, a planner solve cut by its time limit, a release
+of the killed node after its last heartbeat).
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import sys
@@ -22,6 +31,8 @@ import tempfile
 import threading
 import time
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -33,6 +44,7 @@ from agents.uav.scenario import Scenario
 from plants.quadcopter import T_S
 from protocol.samples import Sample, Vector, decode_sample
 from protocol.status import Heartbeat
+from runtime.replay import TimingRecords, TimingReplay
 
 __all__ = ["BusRun", "run_bus"]
 
@@ -101,7 +113,8 @@ def run_bus(sc: Scenario, scenario_arg: str, planner: str, *, duration: float,
     report: dict[str, Any] = {"mode": "processes", "deployment": deployment, "scale": scale}
     lock = threading.Lock()
     samples: dict[str, list[Sample[Vector]]] = {}
-    beats: dict[str, Heartbeat] = {}
+    beats: dict[str, Sample[Heartbeat]] = {}
+    records = TimingRecords()
 
     def on_sample(key: str, data: bytes) -> None:
         try:
@@ -117,7 +130,10 @@ def run_bus(sc: Scenario, scenario_arg: str, planner: str, *, duration: float,
         except Exception:
             return
         with lock:
-            beats[s.value.id] = s.value
+            records.add(s.value)
+            newest = beats.get(s.value.id)
+            if newest is None or newest.value.uptime_s <= s.value.uptime_s:
+                beats[s.value.id] = s
 
     kinds = {"sim": "simulator", **{f"lmpc-{v}": "stabilizer" for v in sc.names},
              **{n: "planner" for n in planners}}
@@ -136,8 +152,11 @@ def run_bus(sc: Scenario, scenario_arg: str, planner: str, *, duration: float,
                 roles: dict[str, dict[str, Any]] = {"plant": {"role": "plant"}}
                 for i, name in enumerate(planners):
                     roles[name] = {"role": "planner", "index": i}
+                # A heartbeat after every planner release, so that a killed planner's
+                # timing faults are known up to its last release.
                 children = start_roles(group, "agents.uav.nodes:make_nodes", roles, base,
-                                       t0, deployment, endpoint)
+                                       t0, deployment, endpoint,
+                                       status_period_s=min(1.0, sc.T_hyb * scale))
                 wait_until_alive(bus, group, deployment, kinds, t0, startup_margin_s)
                 print(f"uav bus: router and {len(roles)} node processes up; scenario starts in "
                       f"{t0 - time.time():.1f} s and lasts {duration * scale:.1f} s",
@@ -152,7 +171,8 @@ def run_bus(sc: Scenario, scenario_arg: str, planner: str, *, duration: float,
     n_steps = round(duration / T_S) + 1
     with lock:
         got = {k: list(v) for k, v in samples.items()}
-        hb = dict(beats)
+        hb = {n: b.value for n, b in beats.items()}
+        hb_t = {n: (b.t - t0) / scale for n, b in beats.items()}
     states, volts, sets = {}, {}, {}
     grid = np.arange(n_steps)
     missing = 0
@@ -188,6 +208,7 @@ def run_bus(sc: Scenario, scenario_arg: str, planner: str, *, duration: float,
     report["missing_state_samples"] = missing
     report["heartbeats"] = {n: h.fields for n, h in hb.items()}
     stop_after = None
+    last: float | None = None
     if kill is not None:
         made = []
         for topic_name, lst in got.items():
@@ -196,15 +217,88 @@ def run_bus(sc: Scenario, scenario_arg: str, planner: str, *, duration: float,
         last = max(made) if made else None
         report["kill"] = {"node": kill[0], "at_s": killed_at, "last_release_s": last}
         stop_after = (last if last is not None else -1.0) + 1e-3
+    report["timing"] = timing_report(hb, t0, scale)
+    if kill is not None and last is not None and last > hb_t.get(kill[0], -math.inf) + 1e-6:
+        # The killed node's faults are known up to its last heartbeat; a release after it
+        # may have had some.
+        first = report["timing"]["first_fault_s"]
+        report["timing"]["first_fault_s"] = last if first is None else min(first, last)
+        report["timing"]["unreported_release_s"] = last
     if compare:
-        ref = simulate(sc, planner, duration,
-                       stop=None if kill is None else {kill[0]: stop_after})
+        stop = None if kill is None else {kill[0]: stop_after}
+        with _quiet_nodes():
+            ref = simulate(sc, planner, duration, stop=stop)
         m = min(len(ref.t), n_steps)
-        diff = max(float(np.abs(ref.positions[v][:m] - res.positions[v][:m])[
-            received[v][:m]].max()) for v in sc.names)
-        report["lockstep_compare"] = {"steps_compared": m, "max_abs_position_diff_m": diff,
-                                      "compared_on": "the states the observer received"}
+        fault = report["timing"]["first_fault_s"]
+        m_exact = m if fault is None else min(m, math.ceil(fault / T_S - 1e-6))
+        report["lockstep_compare"] = {
+            "steps_compared": m,
+            "max_abs_position_diff_m": _max_diff(ref, res, received, sc.names, m),
+            "steps_before_first_timing_fault": m_exact,
+            "max_abs_position_diff_before_fault_m":
+                _max_diff(ref, res, received, sc.names, m_exact),
+            "compared_on": "the states the observer received"}
+        replays, exact_until = replay_plan(records, hb, t0, scale)
+        if report["timing"].get("unreported_release_s") is not None:
+            exact_until = min(exact_until, report["timing"]["unreported_release_s"])
+        with _quiet_nodes():
+            rep = simulate(sc, planner, duration, stop=stop, replay=replays)
+        m_replay = m if math.isinf(exact_until) else min(m, math.ceil(exact_until / T_S - 1e-6))
+        report["replay_compare"] = {
+            "exact_until_s": None if math.isinf(exact_until) else exact_until,
+            "steps_compared": m_replay,
+            "max_abs_position_diff_m": _max_diff(rep, res, received, sc.names, m_replay),
+            "faults_replayed": sum(len(r.faults) for r in replays.values())}
     return BusRun(result=res, report=report, samples=got)
+
+
+@contextmanager
+def _quiet_nodes() -> Iterator[None]:
+    """Mute the lock-step reference runs' node warnings (stale inputs): they repeat what the
+    bus run's nodes logged themselves; a failing step still raises."""
+    logger = logging.getLogger("paracoord.node")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
+def _max_diff(ref: UavResult, res: UavResult, received: dict[str, np.ndarray],
+              names: list[str], m: int) -> float:
+    diffs = [np.abs(ref.positions[v][:m] - res.positions[v][:m])[received[v][:m]]
+             for v in names]
+    return max((float(d.max()) for d in diffs if d.size), default=0.0)
+
+
+def replay_plan(records: TimingRecords, hb: dict[str, Heartbeat], t0: float, scale: float
+                ) -> tuple[dict[str, TimingReplay], float]:
+    """Each node's timing faults as a lock-step replay, and the scenario time up to which
+    the replay is exact (``inf``: all of it)."""
+    replays = {n: records.replay(n, t0, scale) for n in records.nodes()}
+    ends = [r.exact_until for r in replays.values() if r.exact_until is not None]
+    ends += [float(v) for h in hb.values()
+             if isinstance(v := h.fields.get("first_time_limited_s"), int | float)]
+    return replays, min(ends, default=math.inf)
+
+
+def timing_report(hb: dict[str, Heartbeat], t0: float, scale: float) -> dict[str, Any]:
+    """Timing faults of the nodes' last heartbeats, in scenario seconds.
+
+    ``first_fault_s`` is the earliest release (over every node) whose inputs may
+    differ from the lock-step run's; ``None`` if no node reported one.
+    """
+    by_node = {n: {"faults": h.timing_faults,
+                   "first_fault_s": None if h.first_timing_fault_t is None
+                   else (h.first_timing_fault_t - t0) / scale,
+                   "late_samples": sum(i.late for i in h.inputs),
+                   "lost_samples": sum(i.gaps for i in h.inputs),
+                   "read_ahead": sum(i.read_ahead for i in h.inputs),
+                   "missed_releases": h.missed}
+               for n, h in sorted(hb.items()) if h.timing_faults}
+    firsts = [f["first_fault_s"] for f in by_node.values() if f["first_fault_s"] is not None]
+    return {"first_fault_s": min(firsts) if firsts else None, "by_node": by_node}
 
 
 def bus_step_times(hb: dict[str, dict[str, Any]]) -> dict[str, float | None]:
