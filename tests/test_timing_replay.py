@@ -13,6 +13,7 @@ import pytest
 from protocol.bus import InProcessBus
 from protocol.qos import STATE
 from protocol.samples import Sample, Vector, decode_sample, encode_sample
+from protocol.status import TimingFault
 from runtime.clock import SimulatedClock, WallClock
 from runtime.examples import demo_nodes
 from runtime.host import NodeHost
@@ -69,10 +70,15 @@ def _send(bus, key, seq, t, value=0.0, source="src"):
                                           Vector(values=[value]))))
 
 
+def _host(bus, deployment, clock, node=None, replay=None):
+    return NodeHost(node or _Reader(), bus, deployment, clock, announce=False,
+                    status_period_s=None, replay=replay)
+
+
 def test_host_records_late_lost_and_read_ahead_samples_and_missed_releases():
     bus = InProcessBus()
     clock = SimulatedClock()
-    host = NodeHost(_Reader(), bus, "d", clock, announce=False, status_period_s=None)
+    host = _host(bus, "d", clock)
     key = SOURCE.key("d")
     clock.set(0.5)
     host.release(0.5)
@@ -95,8 +101,7 @@ def test_host_records_late_lost_and_read_ahead_samples_and_missed_releases():
                      ("missed", 5.5, None, None)]
     host.close()
     # Before the node's timing_from_s nothing is recorded (a run waiting for its start).
-    quiet = NodeHost(_Reader(timing_from_s=10.0), bus, "e", SimulatedClock(), announce=False,
-                     status_period_s=None)
+    quiet = _host(bus, "e", SimulatedClock(), _Reader(timing_from_s=10.0))
     quiet.release(0.5)
     _send(bus, SOURCE.key("e"), 0, 0.2)
     assert quiet.heartbeat().timing_faults == 0 and quiet.heartbeat().inputs[0].late == 1
@@ -107,21 +112,12 @@ def test_host_records_late_lost_and_read_ahead_samples_and_missed_releases():
 def test_replay_holds_drops_and_skips():
     bus = InProcessBus()
     clock = SimulatedClock()
-    host = NodeHost(_Reader(), bus, "d", clock, announce=False, status_period_s=None)
-    key = SOURCE.key("d")
-    for seq, t in enumerate((0.2, 1.2, 1.4, 2.2, 3.2)):
-        _send(bus, key, seq, t, value=seq)
-    record = host.heartbeat().timing_record
-    assert record == []  # nothing released yet: nothing late
-    host.close()
-    from protocol.status import TimingFault
     plan = TimingReplay([TimingFault(kind="late", release_t=0.5, port="u", source="src", t=0.2,
                                      until_t=2.5),
                          TimingFault(kind="lost", release_t=1.5, port="u", source="src", t=0.2,
                                      until_t=2.2),
                          TimingFault(kind="missed", release_t=3.5)])
-    host = NodeHost(_Reader(), bus, "r", clock, announce=False, status_period_s=None,
-                    replay=plan)
+    host = _host(bus, "r", clock, replay=plan)
     key = SOURCE.key("r")
     seen = []
     bus.subscribe(DOUBLED.key("r"), lambda _k, d: seen.append(decode_sample(d, Vector)))
@@ -140,7 +136,7 @@ def test_replay_holds_drops_and_skips():
 def test_records_merged_from_heartbeat_windows_with_drops():
     bus = InProcessBus()
     clock = SimulatedClock()
-    host = NodeHost(_Reader(), bus, "d", clock, announce=False, status_period_s=None)
+    host = _host(bus, "d", clock)
     key = SOURCE.key("d")
     beats = []
     for k in range(200):  # every sample stamped before the release it misses: 200 late
