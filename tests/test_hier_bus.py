@@ -85,19 +85,80 @@ def test_comparison_with_lockstep_can_fail(setup2):
     assert not _compare("hinone", setup2, run, SECTION2.t_end, None, None)["equal"]
 
 
+def test_wall_time_run_with_missed_releases_equals_its_replay(setup2):
+    """The plant and HiMPC nodes in wall time on the in-process bus (20x real time); the
+    lower layer's release at 20 s stalls for three periods, so the next three are missed
+    and every later state is three steps behind the lock-step run's. The replay of the
+    nodes' timing faults skips the same releases and gives every state the bus run
+    published, bit for bit, matched by time."""
+    import math
+    import time
+
+    from agents.hierarchical.components import TOPIC_STATE
+    from protocol.bus import InProcessBus
+    from protocol.samples import Vector, decode_sample
+    from runtime.clock import WallClock
+    from runtime.host import NodeHost
+    from runtime.replay import TimingRecords
+    from runtime.wallclock import WallClockRunner
+
+    scale = 0.05
+    t0 = math.ceil(time.time() + 1.0)
+    nodes = make_nodes("plant", "himpc", t0=t0, scale=scale) + make_nodes(
+        "upper", "himpc", t0=t0, scale=scale)
+    lower = next(n for n in nodes if n.name == "lower")
+    step = lower.step
+
+    def stalling_step(t, inputs):
+        if abs((t - t0) / scale - 20.0) < 1e-6:
+            time.sleep(3 * lower.period_s)
+        return step(t, inputs)
+
+    lower.step = stalling_step
+    bus = InProcessBus()
+    states = []
+    bus.subscribe(f"paracoord/w/topic/{TOPIC_STATE}",
+                  lambda _k, d: states.append(decode_sample(d, Vector)))
+    hosts = [NodeHost(n, bus.session(), "w", WallClock()) for n in nodes]
+    with WallClockRunner(hosts):
+        time.sleep(t0 - time.time() + 40.0 * scale)
+    records = TimingRecords()
+    for h in hosts:
+        records.add(h.heartbeat())
+    bus.close()
+    faults, complete = records.record("lower")
+    assert complete and [f.kind for f in faults][:3] == ["missed"] * 3
+    assert faults[0].release_t == pytest.approx(t0 + 20.25 * scale)
+    dt = setup2.loop.plant.dt
+    got = [s for s in states if s.t >= t0 - 1e-6]
+    run = BusRun(report={}, t=np.array([round((s.t - t0) / scale / dt) * dt for s in got]),
+                 x=np.vstack([s.value.values for s in got]))
+    replays = {n: records.replay(n, t0, scale) for n in records.nodes()}
+    replayed = _compare("himpc", setup2, run, 40.0, None, None, replays)
+    plain = _compare("himpc", setup2, run, 40.0, None, None)
+    assert replayed["equal"] and replayed["steps_compared"] >= 150, replayed
+    assert not plain["equal"]
+
+
 @pytest.mark.slow
 def test_processes_over_zenoh_kill_the_upper_layer_mid_run(setup2):
     """Router, plant process and HiMPC process in wall time (5x); HiMPC is SIGKILLed at 52 s,
     after it has answered the infeasible request of 49 s and before its release of 61.375 s:
     the lower layer holds the last reference, nothing is violated, and every state equals
-    the lock-step run's."""
+    the lock-step replay of the nodes' timing faults (and, with none, the lock-step run)."""
     run = run_bus("himpc", setup2, scale=0.2, t_end=62.0, kill=("himpc", 52.0),
                   startup_margin_s=10.0)
     rep = run.report
     assert rep["missing_steps"] == 0 and rep["in_order"]
     assert rep["kill"]["last_release_s"] == pytest.approx(49.125, abs=1e-3)
-    assert rep["lockstep_equal"]["equal"], rep["lockstep_equal"]
-    assert rep["lockstep_equal"]["steps_compared"] == 249
+    # Equal to its lock-step replay (the nodes' timing faults replayed), and with no timing
+    # fault (a quiet machine: none measured) to the plain lock-step run.
+    assert rep["replay_equal"]["equal"], (rep["replay_equal"], rep["timing_faults"])
+    if rep["replay_equal"]["exact_until_s"] is None:
+        assert rep["replay_equal"]["steps_compared"] == 249
+    if not any(rep["timing_faults"].values()):
+        assert rep["lockstep_equal"]["equal"], rep["lockstep_equal"]
+        assert rep["lockstep_equal"]["steps_compared"] == 249
     after = run.t > 49.25 + 1e-9
     assert np.all(run.r[after] == run.r[after][0])
     assert not np.array_equal(run.r[after][0], run.r[0])  # it had moved before dying

@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from agents.uav.nodes import UavResult
 from agents.uav.scenario import load, safety_report
-from paracoord.commands.uav_bus import run_bus
+from paracoord.commands.uav_bus import _max_diff, run_bus
+from plants.quadcopter import T_S
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -48,3 +50,28 @@ def test_processes_over_zenoh_kill_a_planner_mid_run():
     assert safety_report(sc, res.positions)["collisions"] == 0
     beats = rep["heartbeats"]
     assert beats["lmpc-leader"]["solves"] > 100 and beats["plan-leader"]["solves"] >= 7
+
+
+def test_comparison_matches_steps_by_time():
+    """A lock-step replay that skipped the simulator's releases 3 and 4 (as the bus run
+    missed them) has no states there: the comparison matches the rest by their times."""
+    sc = load("formation")
+    grid = np.arange(10)
+    bus = {v: np.zeros((10, 12)) for v in sc.names}
+    for v in sc.names:
+        bus[v][:, 3] = grid
+    kept = np.array([0, 1, 2, 5, 6, 7, 8, 9])
+    ref = {v: bus[v][kept].copy() for v in sc.names}
+
+    def result(t, states):
+        return UavResult(scenario=sc, planner="decentralized", t=t, states=states, volts={},
+                         setpoints={}, wall_s=0.0)
+
+    received = {v: np.ones(10, dtype=bool) for v in sc.names}
+    a, b = result(kept * T_S, ref), result(grid * T_S, bus)
+    assert _max_diff(a, b, received, sc.names, 10) == 0.0
+    ref["f1"][4, 3] += 0.5  # step 6
+    assert _max_diff(a, b, received, sc.names, 10) == 0.5
+    assert _max_diff(a, b, received, sc.names, 6) == 0.0  # only steps before 6
+    received["f1"][6] = False  # a state the observer missed is not compared
+    assert _max_diff(a, b, received, sc.names, 10) == 0.0

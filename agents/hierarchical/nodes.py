@@ -14,6 +14,7 @@ deterministic. It is the only lock-step driver of the hierarchy.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -42,6 +43,7 @@ from protocol.qos import SETPOINT, STATE, TELEMETRY, QoS
 from protocol.samples import Payload, Vector, decode_sample
 from runtime.lockstep import LockstepRunner
 from runtime.node import Inputs, Node, Topic
+from runtime.replay import TimingReplay
 
 __all__ = ["ComponentNode", "make_nodes", "port_of", "simulate"]
 
@@ -68,9 +70,11 @@ class ComponentNode(Node):
     ----------
     component : Component
         The wrapped component (its name, kind, period, phase and topics are the node's).
+    timing_from_s : float
+        Release time from which the host records timing faults (the scenario start).
     """
 
-    def __init__(self, component: Component) -> None:
+    def __init__(self, component: Component, timing_from_s: float = -math.inf) -> None:
         self.component = component
         self._in = {port_of(t): t for t in component.inputs}
         self._out = {t: port_of(t) for t in component.outputs}
@@ -81,6 +85,7 @@ class ComponentNode(Node):
             inputs={p: Topic(t, Vector, _qos(t)) for p, t in self._in.items()},
             outputs={p: Topic(t, Vector, _qos(t)) for t, p in self._out.items()},
             kind=component.kind,
+            timing_from_s=timing_from_s,
         )
 
     def step(self, t: float, inputs: Inputs) -> Mapping[str, Payload]:
@@ -135,7 +140,7 @@ def make_nodes(
             comps = [comps[int(index)]]
     else:
         raise ValueError(f"field 'role': expected 'plant' or 'upper', got {role!r}")
-    return [ComponentNode(c) for c in comps]
+    return [ComponentNode(c, timing_from_s=tb.t0) for c in comps]
 
 
 def series(samples: Sequence[Any], topic: str, deployment: str) -> tuple[np.ndarray, np.ndarray]:
@@ -154,6 +159,7 @@ def simulate(
     stop: Mapping[str, float] | None = None,
     t_end: float | None = None,
     reverse: bool = False,
+    replay: Mapping[str, TimingReplay] | None = None,
 ) -> SimulationResult:
     """Run one controller on the setup's scenario under the runtime's lock-step runner.
 
@@ -176,6 +182,8 @@ def simulate(
     reverse : bool
         Give the runner the nodes in reverse order (the trajectory must not change:
         the phases, not the order, separate writers from readers).
+    replay : mapping, optional
+        Node name -> timing faults of a wall-time run to reproduce (:mod:`runtime.replay`).
 
     Returns
     -------
@@ -196,7 +204,8 @@ def simulate(
     end = setup.scenario.t_end if t_end is None else float(t_end)
     # Staleness is only watched for the events it records; once per lower step is enough
     # (the default, a quarter of the shortest period, quadruples the watch events).
-    with LockstepRunner(nodes, deployment, watch_period_s=setup.loop.plant.dt) as runner:
+    with LockstepRunner(nodes, deployment, watch_period_s=setup.loop.plant.dt,
+                        replay=replay) as runner:
         for name, t in (stop or {}).items():
             runner.stop_node_at(name, t)
         result = runner.run(end)

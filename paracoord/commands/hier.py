@@ -421,6 +421,10 @@ def _simulate_bus(args: argparse.Namespace, controllers: list[str], setup: Any,
                   f"release at {last_s}); the lower layer held its reference")
         print(f"  same trajectory as the lock-step run: {eq['equal']} ({eq['steps_compared']} "
               f"steps, max |dx| = {eq['max_abs_state_diff']:.3g})")
+        rq = rep["replay_equal"]
+        print(f"  same trajectory as the lock-step replay of its "
+              f"{sum(rep['timing_faults'].values())} timing faults: {rq['equal']} "
+              f"({rq['steps_compared']} steps, max |dx| = {rq['max_abs_state_diff']:.3g})")
     return EXIT_OK
 
 

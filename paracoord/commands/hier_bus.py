@@ -31,6 +31,8 @@ from agents.hierarchical.components import TOPIC_APPLIED, TOPIC_STATE
 from agents.hierarchical.nodes import simulate
 from agents.hierarchical.scenario import SCENARIOS, Setup, make_setup, upper_components
 from protocol.samples import Sample, Vector, decode_sample
+from protocol.status import Heartbeat
+from runtime.replay import TimingRecords, TimingReplay
 
 __all__ = ["BusRun", "run_bus"]
 
@@ -118,6 +120,18 @@ def run_bus(
         with lock:
             run.samples.setdefault(sample.topic, []).append(sample)
 
+    records = TimingRecords()
+    beat_t: dict[str, float] = {}  # newest heartbeat stamp of each node
+
+    def on_status(key: str, data: bytes) -> None:
+        try:
+            beat = decode_sample(data, Heartbeat)
+        except Exception:
+            return
+        with lock:
+            records.add(beat.value)
+            beat_t[beat.value.id] = max(beat.t, beat_t.get(beat.value.id, -math.inf))
+
     base = {"controller": controller, "scenario": setup.scenario.name, "scale": scale,
             "N": setup.N, "Ni": list(setup.N_sub), "timing": setup.timing,
             "gain": gain, "topology": topology, "sets": setup.sets,
@@ -129,6 +143,8 @@ def run_bus(
             start_router(group, endpoint, deployment, startup_margin_s)
             with ZenohBus(ZenohOptions(mode="client", connect=[endpoint])) as bus:
                 bus.subscribe(keys.topic(deployment, "mass_spring", "**"), on_sample)
+                for name, kind in kinds.items():
+                    bus.subscribe(keys.status_key(deployment, kind, name), on_status)
                 t0 = math.ceil(time.time() + startup_margin_s)
                 run.report["t0"] = t0
                 roles = {"plant": {"role": "plant"}}
@@ -142,7 +158,9 @@ def run_bus(
                       file=status, flush=True)
                 end = t0 + (t_end + 0.5 * setup.loop.plant.dt) * scale
                 killed_at = run_until(end, t0, scale, kill, children, status, "hier bus")
-                time.sleep(0.2)
+                # The heartbeats after the end (an upper's after its next release: a late
+                # input of its last release is counted after that release has run).
+                time.sleep(1.2 + max(u.period_s for u in uppers) * scale)
         finally:
             group.stop()
     dt = setup.loop.plant.dt
@@ -171,18 +189,40 @@ def run_bus(
         run.report["kill"] = {"node": kill[0], "at_s": killed_at,
                               "last_release_s": max(made) if made else None}
     run.report["lockstep_equal"] = _compare(controller, setup, run, t_end, kill, stop_after)
+    with lock:
+        replays = {n: records.replay(n, t0, scale) for n in records.nodes()}
+        run.report["timing_faults"] = {n: len(records.record(n)[0]) for n in records.nodes()}
+        last_beat = {n: (t - t0) / scale for n, t in beat_t.items()}
+    ends = [r.exact_until for r in replays.values() if r.exact_until is not None]
+    last = None if kill is None else run.report["kill"]["last_release_s"]
+    if kill is not None and last is not None and last > last_beat.get(kill[0], -math.inf) + 1e-6:
+        ends.append(last)  # the killed node's faults are known up to its last heartbeat
+    until = min(ends, default=None)
+    run.report["replay_equal"] = _compare(controller, setup, run, t_end, kill, stop_after,
+                                          replays, until)
+    run.report["replay_equal"]["exact_until_s"] = until
     return run
 
 
 def _compare(controller: str, setup: Setup, run: BusRun, t_end: float,
-             kill: tuple[str, float] | None, stop_after: float | None) -> dict[str, Any]:
+             kill: tuple[str, float] | None, stop_after: float | None,
+             replay: dict[str, TimingReplay] | None = None, until: float | None = None
+             ) -> dict[str, Any]:
+    """The bus trajectory against a lock-step run (or replay) of the same nodes, on the
+    lower steps both published (before ``until``), matched by their times: a replayed
+    missed release leaves its step out of the lock-step series too."""
     stop = None if kill is None else {kill[0]: stop_after}
-    x_ref = simulate(controller, setup, stop=stop).x
-    k = np.round(run.t / setup.loop.plant.dt).astype(int)
-    k_ok = k[k < len(x_ref)]
-    diff = float(np.abs(run.x[: len(k_ok)] - x_ref[k_ok]).max()) if len(k_ok) else float("inf")
-    return {"steps_compared": len(k_ok), "max_abs_state_diff": diff,
-            "equal": bool(len(k_ok) and diff == 0.0)}
+    ref = simulate(controller, setup, stop=stop, replay=replay)
+    dt = setup.loop.plant.dt
+    row = {k: i for i, k in enumerate(np.round(ref.t / dt).astype(int).tolist())}
+    k = np.round(run.t / dt).astype(int).tolist()
+    n = math.inf if until is None else math.ceil(until / dt - 1e-6)
+    pairs = [(i, row[kk]) for i, kk in enumerate(k) if kk in row and kk < n]
+    if not pairs:
+        return {"steps_compared": 0, "max_abs_state_diff": float("inf"), "equal": False}
+    mine, theirs = (list(c) for c in zip(*pairs, strict=True))
+    diff = float(np.abs(run.x[mine] - ref.x[theirs]).max())
+    return {"steps_compared": len(pairs), "max_abs_state_diff": diff, "equal": diff == 0.0}
 
 
 def bus_violations(run: BusRun, setup: Setup) -> dict[str, Any]:

@@ -267,8 +267,14 @@ def _quiet_nodes() -> Iterator[None]:
 
 def _max_diff(ref: UavResult, res: UavResult, received: dict[str, np.ndarray],
               names: list[str], m: int) -> float:
-    diffs = [np.abs(ref.positions[v][:m] - res.positions[v][:m])[received[v][:m]]
-             for v in names]
+    """Largest position difference over the first ``m`` steps the observer received, matched
+    by time (a replayed missed release leaves its step out of the lock-step series)."""
+    k = np.round(ref.t / T_S).astype(int)
+    rows = np.nonzero(k < m)[0]
+    diffs = []
+    for v in names:
+        got = rows[received[v][k[rows]]]
+        diffs.append(np.abs(ref.positions[v][got] - res.positions[v][k[got]]))
     return max((float(d.max()) for d in diffs if d.size), default=0.0)
 
 
