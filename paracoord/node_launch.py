@@ -9,14 +9,59 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 import time
 from typing import Any, TextIO
 
 from paracoord.launch import Child, LaunchError, ProcessGroup, child_argv
 from protocol import keys
 from protocol.bus.zenoh_bus import ZenohBus
+from protocol.samples import Sample, decode_sample
+from protocol.status import Heartbeat
+from runtime.replay import TimingRecords, TimingReplay
 
-__all__ = ["run_until", "start_roles", "start_router", "wait_until_alive"]
+__all__ = ["HeartbeatLog", "run_until", "start_roles", "start_router", "wait_until_alive"]
+
+
+class HeartbeatLog:
+    """The heartbeats of a run's nodes as an observer receives them: each node's newest
+    (by its uptime) with its stamp, and the merged timing-fault records."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._records = TimingRecords()
+        self._newest: dict[str, Sample[Heartbeat]] = {}
+
+    def subscribe(self, bus: ZenohBus, deployment: str, kinds: dict[str, str]) -> None:
+        """Receive the heartbeats of node name -> kind."""
+        for name, kind in kinds.items():
+            bus.subscribe(keys.status_key(deployment, kind, name), self._on_status)
+
+    def _on_status(self, key: str, data: bytes) -> None:
+        try:
+            beat = decode_sample(data, Heartbeat)
+        except Exception:
+            return  # not a heartbeat: nothing to learn from it
+        with self._lock:
+            self._records.add(beat.value)
+            newest = self._newest.get(beat.value.id)
+            if newest is None or newest.value.uptime_s <= beat.value.uptime_s:
+                self._newest[beat.value.id] = beat
+
+    def newest(self) -> dict[str, Sample[Heartbeat]]:
+        """Node name -> its newest heartbeat sample."""
+        with self._lock:
+            return dict(self._newest)
+
+    def replays(self, t0: float, scale: float) -> dict[str, TimingReplay]:
+        """Node name -> its timing faults as a lock-step replay (scenario time)."""
+        with self._lock:
+            return {n: self._records.replay(n, t0, scale) for n in self._records.nodes()}
+
+    def fault_counts(self) -> dict[str, int]:
+        """Node name -> timing faults received."""
+        with self._lock:
+            return {n: len(self._records.record(n)[0]) for n in self._records.nodes()}
 
 
 def start_router(group: ProcessGroup, endpoint: str, deployment: str,

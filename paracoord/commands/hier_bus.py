@@ -31,8 +31,7 @@ from agents.hierarchical.components import TOPIC_APPLIED, TOPIC_STATE
 from agents.hierarchical.nodes import simulate
 from agents.hierarchical.scenario import SCENARIOS, Setup, make_setup, upper_components
 from protocol.samples import Sample, Vector, decode_sample
-from protocol.status import Heartbeat
-from runtime.replay import TimingRecords, TimingReplay
+from runtime.replay import TimingReplay
 
 __all__ = ["BusRun", "run_bus"]
 
@@ -95,7 +94,13 @@ def run_bus(
         Progress lines (default stderr).
     """
     from paracoord.launch import ProcessGroup
-    from paracoord.node_launch import run_until, start_roles, start_router, wait_until_alive
+    from paracoord.node_launch import (
+        HeartbeatLog,
+        run_until,
+        start_roles,
+        start_router,
+        wait_until_alive,
+    )
     from paracoord.router import free_port
     from protocol import keys
     from protocol.bus.zenoh_bus import ZenohBus, ZenohOptions
@@ -120,17 +125,7 @@ def run_bus(
         with lock:
             run.samples.setdefault(sample.topic, []).append(sample)
 
-    records = TimingRecords()
-    beat_t: dict[str, float] = {}  # newest heartbeat stamp of each node
-
-    def on_status(key: str, data: bytes) -> None:
-        try:
-            beat = decode_sample(data, Heartbeat)
-        except Exception:
-            return
-        with lock:
-            records.add(beat.value)
-            beat_t[beat.value.id] = max(beat.t, beat_t.get(beat.value.id, -math.inf))
+    beats = HeartbeatLog()
 
     base = {"controller": controller, "scenario": setup.scenario.name, "scale": scale,
             "N": setup.N, "Ni": list(setup.N_sub), "timing": setup.timing,
@@ -143,8 +138,7 @@ def run_bus(
             start_router(group, endpoint, deployment, startup_margin_s)
             with ZenohBus(ZenohOptions(mode="client", connect=[endpoint])) as bus:
                 bus.subscribe(keys.topic(deployment, "mass_spring", "**"), on_sample)
-                for name, kind in kinds.items():
-                    bus.subscribe(keys.status_key(deployment, kind, name), on_status)
+                beats.subscribe(bus, deployment, kinds)
                 t0 = math.ceil(time.time() + startup_margin_s)
                 run.report["t0"] = t0
                 roles = {"plant": {"role": "plant"}}
@@ -189,10 +183,9 @@ def run_bus(
         run.report["kill"] = {"node": kill[0], "at_s": killed_at,
                               "last_release_s": max(made) if made else None}
     run.report["lockstep_equal"] = _compare(controller, setup, run, t_end, kill, stop_after)
-    with lock:
-        replays = {n: records.replay(n, t0, scale) for n in records.nodes()}
-        run.report["timing_faults"] = {n: len(records.record(n)[0]) for n in records.nodes()}
-        last_beat = {n: (t - t0) / scale for n, t in beat_t.items()}
+    replays = beats.replays(t0, scale)
+    run.report["timing_faults"] = beats.fault_counts()
+    last_beat = {n: (b.t - t0) / scale for n, b in beats.newest().items()}
     ends = [r.exact_until for r in replays.values() if r.exact_until is not None]
     last = None if kill is None else run.report["kill"]["last_release_s"]
     if kill is not None and last is not None and last > last_beat.get(kill[0], -math.inf) + 1e-6:

@@ -44,7 +44,7 @@ from agents.uav.scenario import Scenario
 from plants.quadcopter import T_S
 from protocol.samples import Sample, Vector, decode_sample
 from protocol.status import Heartbeat
-from runtime.replay import TimingRecords, TimingReplay
+from runtime.replay import TimingReplay
 
 __all__ = ["BusRun", "run_bus"]
 
@@ -99,7 +99,13 @@ def run_bus(sc: Scenario, scenario_arg: str, planner: str, *, duration: float,
         Progress lines (default stderr).
     """
     from paracoord.launch import ProcessGroup
-    from paracoord.node_launch import run_until, start_roles, start_router, wait_until_alive
+    from paracoord.node_launch import (
+        HeartbeatLog,
+        run_until,
+        start_roles,
+        start_router,
+        wait_until_alive,
+    )
     from paracoord.router import free_port
     from protocol import keys
     from protocol.bus.zenoh_bus import ZenohBus, ZenohOptions
@@ -113,8 +119,7 @@ def run_bus(sc: Scenario, scenario_arg: str, planner: str, *, duration: float,
     report: dict[str, Any] = {"mode": "processes", "deployment": deployment, "scale": scale}
     lock = threading.Lock()
     samples: dict[str, list[Sample[Vector]]] = {}
-    beats: dict[str, Sample[Heartbeat]] = {}
-    records = TimingRecords()
+    beats = HeartbeatLog()
 
     def on_sample(key: str, data: bytes) -> None:
         try:
@@ -123,17 +128,6 @@ def run_bus(sc: Scenario, scenario_arg: str, planner: str, *, duration: float,
             return
         with lock:
             samples.setdefault(s.topic, []).append(s)
-
-    def on_status(key: str, data: bytes) -> None:
-        try:
-            s = decode_sample(data, Heartbeat)
-        except Exception:
-            return
-        with lock:
-            records.add(s.value)
-            newest = beats.get(s.value.id)
-            if newest is None or newest.value.uptime_s <= s.value.uptime_s:
-                beats[s.value.id] = s
 
     kinds = {"sim": "simulator", **{f"lmpc-{v}": "stabilizer" for v in sc.names},
              **{n: "planner" for n in planners}}
@@ -145,8 +139,7 @@ def run_bus(sc: Scenario, scenario_arg: str, planner: str, *, duration: float,
             start_router(group, endpoint, deployment, startup_margin_s)
             with ZenohBus(ZenohOptions(mode="client", connect=[endpoint])) as bus:
                 bus.subscribe(keys.topic(deployment, "uav", "**"), on_sample)
-                for n, kind in kinds.items():
-                    bus.subscribe(keys.status_key(deployment, kind, n), on_status)
+                beats.subscribe(bus, deployment, kinds)
                 t0 = math.ceil(time.time() + startup_margin_s)
                 report["t0"] = t0
                 roles: dict[str, dict[str, Any]] = {"plant": {"role": "plant"}}
@@ -171,8 +164,9 @@ def run_bus(sc: Scenario, scenario_arg: str, planner: str, *, duration: float,
     n_steps = round(duration / T_S) + 1
     with lock:
         got = {k: list(v) for k, v in samples.items()}
-        hb = {n: b.value for n, b in beats.items()}
-        hb_t = {n: (b.t - t0) / scale for n, b in beats.items()}
+    newest = beats.newest()
+    hb = {n: b.value for n, b in newest.items()}
+    hb_t = {n: (b.t - t0) / scale for n, b in newest.items()}
     states, volts, sets = {}, {}, {}
     grid = np.arange(n_steps)
     missing = 0
@@ -238,7 +232,8 @@ def run_bus(sc: Scenario, scenario_arg: str, planner: str, *, duration: float,
             "max_abs_position_diff_before_fault_m":
                 _max_diff(ref, res, received, sc.names, m_exact),
             "compared_on": "the states the observer received"}
-        replays, exact_until = replay_plan(records, hb, t0, scale)
+        replays = beats.replays(t0, scale)
+        exact_until = replay_exact_until(replays, hb)
         if report["timing"].get("unreported_release_s") is not None:
             exact_until = min(exact_until, report["timing"]["unreported_release_s"])
         with _quiet_nodes():
@@ -278,15 +273,13 @@ def _max_diff(ref: UavResult, res: UavResult, received: dict[str, np.ndarray],
     return max((float(d.max()) for d in diffs if d.size), default=0.0)
 
 
-def replay_plan(records: TimingRecords, hb: dict[str, Heartbeat], t0: float, scale: float
-                ) -> tuple[dict[str, TimingReplay], float]:
-    """Each node's timing faults as a lock-step replay, and the scenario time up to which
-    the replay is exact (``inf``: all of it)."""
-    replays = {n: records.replay(n, t0, scale) for n in records.nodes()}
+def replay_exact_until(replays: dict[str, TimingReplay], hb: dict[str, Heartbeat]) -> float:
+    """Scenario time up to which the nodes' replays are exact (``inf``: all of it): a
+    replay's own end, or a planner solve cut by its time limit."""
     ends = [r.exact_until for r in replays.values() if r.exact_until is not None]
     ends += [float(v) for h in hb.values()
              if isinstance(v := h.fields.get("first_time_limited_s"), int | float)]
-    return replays, min(ends, default=math.inf)
+    return min(ends, default=math.inf)
 
 
 def timing_report(hb: dict[str, Heartbeat], t0: float, scale: float) -> dict[str, Any]:
