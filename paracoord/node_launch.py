@@ -8,9 +8,13 @@ the Unix-time grid from ``t0``.
 from __future__ import annotations
 
 import json
+import logging
+import math
 import os
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any, TextIO
 
 from paracoord.launch import Child, LaunchError, ProcessGroup, child_argv
@@ -20,7 +24,8 @@ from protocol.samples import Sample, decode_sample
 from protocol.status import Heartbeat
 from runtime.replay import TimingRecords, TimingReplay
 
-__all__ = ["HeartbeatLog", "run_until", "start_roles", "start_router", "wait_until_alive"]
+__all__ = ["HeartbeatLog", "quiet_nodes", "run_until", "start_roles", "start_router",
+           "wait_until_alive"]
 
 
 class HeartbeatLog:
@@ -62,6 +67,29 @@ class HeartbeatLog:
         """Node name -> timing faults received."""
         with self._lock:
             return {n: len(self._records.record(n)[0]) for n in self._records.nodes()}
+
+    def unreported_release(self, node: str, last_release_s: float | None, t0: float,
+                           scale: float) -> float | None:
+        """``last_release_s`` (scenario time) if the killed ``node`` made that release after
+        its last heartbeat: its timing faults are known only up to that heartbeat."""
+        newest = self.newest().get(node)
+        last_beat = -math.inf if newest is None else (newest.t - t0) / scale
+        if last_release_s is not None and last_release_s > last_beat + 1e-6:
+            return last_release_s
+        return None
+
+
+@contextmanager
+def quiet_nodes() -> Iterator[None]:
+    """Mute the node warnings (stale inputs) of lock-step reference runs: they repeat what
+    the bus run's nodes logged themselves; a failing step still raises."""
+    logger = logging.getLogger("paracoord.node")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 def start_router(group: ProcessGroup, endpoint: str, deployment: str,

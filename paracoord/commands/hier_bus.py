@@ -93,14 +93,8 @@ def run_bus(
     status : text stream, optional
         Progress lines (default stderr).
     """
+    from paracoord import node_launch
     from paracoord.launch import ProcessGroup
-    from paracoord.node_launch import (
-        HeartbeatLog,
-        run_until,
-        start_roles,
-        start_router,
-        wait_until_alive,
-    )
     from paracoord.router import free_port
     from protocol import keys
     from protocol.bus.zenoh_bus import ZenohBus, ZenohOptions
@@ -125,7 +119,7 @@ def run_bus(
         with lock:
             run.samples.setdefault(sample.topic, []).append(sample)
 
-    beats = HeartbeatLog()
+    beats = node_launch.HeartbeatLog()
 
     base = {"controller": controller, "scenario": setup.scenario.name, "scale": scale,
             "N": setup.N, "Ni": list(setup.N_sub), "timing": setup.timing,
@@ -135,7 +129,7 @@ def run_bus(
     with tempfile.TemporaryDirectory(prefix="paracoord-hier-") as logs:
         group = ProcessGroup(Path(logs))
         try:
-            start_router(group, endpoint, deployment, startup_margin_s)
+            node_launch.start_router(group, endpoint, deployment, startup_margin_s)
             with ZenohBus(ZenohOptions(mode="client", connect=[endpoint])) as bus:
                 bus.subscribe(keys.topic(deployment, "mass_spring", "**"), on_sample)
                 beats.subscribe(bus, deployment, kinds)
@@ -144,14 +138,16 @@ def run_bus(
                 roles = {"plant": {"role": "plant"}}
                 for i, name in enumerate(upper_names):
                     roles[name] = {"role": "upper", "index": i}
-                children = start_roles(group, "agents.hierarchical.nodes:make_nodes", roles,
-                                       base, t0, deployment, endpoint)
-                wait_until_alive(bus, group, deployment, kinds, t0, startup_margin_s)
+                children = node_launch.start_roles(
+                    group, "agents.hierarchical.nodes:make_nodes", roles, base, t0, deployment,
+                    endpoint)
+                node_launch.wait_until_alive(bus, group, deployment, kinds, t0, startup_margin_s)
                 print(f"hier bus: router and {len(roles)} node processes up; scenario starts "
                       f"in {t0 - time.time():.1f} s and lasts {t_end * scale:.1f} s",
                       file=status, flush=True)
                 end = t0 + (t_end + 0.5 * setup.loop.plant.dt) * scale
-                killed_at = run_until(end, t0, scale, kill, children, status, "hier bus")
+                killed_at = node_launch.run_until(end, t0, scale, kill, children, status,
+                                                  "hier bus")
                 # The heartbeats after the end (an upper's after its next release: a late
                 # input of its last release is counted after that release has run).
                 time.sleep(1.2 + max(u.period_s for u in uppers) * scale)
@@ -182,17 +178,18 @@ def run_bus(
         stop_after = (max(made) if made else -1.0) + 1e-3
         run.report["kill"] = {"node": kill[0], "at_s": killed_at,
                               "last_release_s": max(made) if made else None}
-    run.report["lockstep_equal"] = _compare(controller, setup, run, t_end, kill, stop_after)
     replays = beats.replays(t0, scale)
     run.report["timing_faults"] = beats.fault_counts()
-    last_beat = {n: (b.t - t0) / scale for n, b in beats.newest().items()}
     ends = [r.exact_until for r in replays.values() if r.exact_until is not None]
-    last = None if kill is None else run.report["kill"]["last_release_s"]
-    if kill is not None and last is not None and last > last_beat.get(kill[0], -math.inf) + 1e-6:
-        ends.append(last)  # the killed node's faults are known up to its last heartbeat
-    until = min(ends, default=None)
-    run.report["replay_equal"] = _compare(controller, setup, run, t_end, kill, stop_after,
-                                          replays, until)
+    if kill is not None:
+        ends.append(beats.unreported_release(kill[0], run.report["kill"]["last_release_s"],
+                                             t0, scale))
+    until = min((e for e in ends if e is not None), default=None)
+    with node_launch.quiet_nodes():
+        run.report["lockstep_equal"] = _compare(controller, setup, run, t_end, kill,
+                                                stop_after)
+        run.report["replay_equal"] = _compare(controller, setup, run, t_end, kill, stop_after,
+                                              replays, until)
     run.report["replay_equal"]["exact_until_s"] = until
     return run
 

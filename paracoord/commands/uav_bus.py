@@ -23,7 +23,6 @@ of the killed node after its last heartbeat).
 
 from __future__ import annotations
 
-import logging
 import math
 import os
 import sys
@@ -31,8 +30,6 @@ import tempfile
 import threading
 import time
 import uuid
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -98,14 +95,8 @@ def run_bus(sc: Scenario, scenario_arg: str, planner: str, *, duration: float,
     status : text stream, optional
         Progress lines (default stderr).
     """
+    from paracoord import node_launch
     from paracoord.launch import ProcessGroup
-    from paracoord.node_launch import (
-        HeartbeatLog,
-        run_until,
-        start_roles,
-        start_router,
-        wait_until_alive,
-    )
     from paracoord.router import free_port
     from protocol import keys
     from protocol.bus.zenoh_bus import ZenohBus, ZenohOptions
@@ -119,7 +110,7 @@ def run_bus(sc: Scenario, scenario_arg: str, planner: str, *, duration: float,
     report: dict[str, Any] = {"mode": "processes", "deployment": deployment, "scale": scale}
     lock = threading.Lock()
     samples: dict[str, list[Sample[Vector]]] = {}
-    beats = HeartbeatLog()
+    beats = node_launch.HeartbeatLog()
 
     def on_sample(key: str, data: bytes) -> None:
         try:
@@ -136,7 +127,7 @@ def run_bus(sc: Scenario, scenario_arg: str, planner: str, *, duration: float,
     with tempfile.TemporaryDirectory(prefix="paracoord-uav-") as logs:
         group = ProcessGroup(Path(logs))
         try:
-            start_router(group, endpoint, deployment, startup_margin_s)
+            node_launch.start_router(group, endpoint, deployment, startup_margin_s)
             with ZenohBus(ZenohOptions(mode="client", connect=[endpoint])) as bus:
                 bus.subscribe(keys.topic(deployment, "uav", "**"), on_sample)
                 beats.subscribe(bus, deployment, kinds)
@@ -147,16 +138,16 @@ def run_bus(sc: Scenario, scenario_arg: str, planner: str, *, duration: float,
                     roles[name] = {"role": "planner", "index": i}
                 # A heartbeat after every planner release, so that a killed planner's
                 # timing faults are known up to its last release.
-                children = start_roles(group, "agents.uav.nodes:make_nodes", roles, base,
-                                       t0, deployment, endpoint,
-                                       status_period_s=min(1.0, sc.T_hyb * scale))
-                wait_until_alive(bus, group, deployment, kinds, t0, startup_margin_s)
+                children = node_launch.start_roles(
+                    group, "agents.uav.nodes:make_nodes", roles, base, t0, deployment, endpoint,
+                    status_period_s=min(1.0, sc.T_hyb * scale))
+                node_launch.wait_until_alive(bus, group, deployment, kinds, t0, startup_margin_s)
                 print(f"uav bus: router and {len(roles)} node processes up; scenario starts in "
                       f"{t0 - time.time():.1f} s and lasts {duration * scale:.1f} s",
                       file=status, flush=True)
                 end = t0 + (duration + 0.5 * T_S) * scale
                 w0 = time.perf_counter() + (t0 - time.time())
-                killed_at = run_until(end, t0, scale, kill, children, status, "uav bus")
+                killed_at = node_launch.run_until(end, t0, scale, kill, children, status, "uav bus")
                 time.sleep(0.3 + 2 * scale)  # the last heartbeats
         finally:
             group.stop()
@@ -164,9 +155,7 @@ def run_bus(sc: Scenario, scenario_arg: str, planner: str, *, duration: float,
     n_steps = round(duration / T_S) + 1
     with lock:
         got = {k: list(v) for k, v in samples.items()}
-    newest = beats.newest()
-    hb = {n: b.value for n, b in newest.items()}
-    hb_t = {n: (b.t - t0) / scale for n, b in newest.items()}
+    hb = {n: b.value for n, b in beats.newest().items()}
     states, volts, sets = {}, {}, {}
     grid = np.arange(n_steps)
     missing = 0
@@ -212,15 +201,15 @@ def run_bus(sc: Scenario, scenario_arg: str, planner: str, *, duration: float,
         report["kill"] = {"node": kill[0], "at_s": killed_at, "last_release_s": last}
         stop_after = (last if last is not None else -1.0) + 1e-3
     report["timing"] = timing_report(hb, t0, scale)
-    if kill is not None and last is not None and last > hb_t.get(kill[0], -math.inf) + 1e-6:
-        # The killed node's faults are known up to its last heartbeat; a release after it
-        # may have had some.
+    unreported = None if kill is None else beats.unreported_release(kill[0], last, t0, scale)
+    if unreported is not None:  # that release may have had faults of its own
         first = report["timing"]["first_fault_s"]
-        report["timing"]["first_fault_s"] = last if first is None else min(first, last)
-        report["timing"]["unreported_release_s"] = last
+        report["timing"]["first_fault_s"] = unreported if first is None else min(first,
+                                                                                 unreported)
+        report["timing"]["unreported_release_s"] = unreported
     if compare:
         stop = None if kill is None else {kill[0]: stop_after}
-        with _quiet_nodes():
+        with node_launch.quiet_nodes():
             ref = simulate(sc, planner, duration, stop=stop)
         m = min(len(ref.t), n_steps)
         fault = report["timing"]["first_fault_s"]
@@ -234,9 +223,9 @@ def run_bus(sc: Scenario, scenario_arg: str, planner: str, *, duration: float,
             "compared_on": "the states the observer received"}
         replays = beats.replays(t0, scale)
         exact_until = replay_exact_until(replays, hb)
-        if report["timing"].get("unreported_release_s") is not None:
-            exact_until = min(exact_until, report["timing"]["unreported_release_s"])
-        with _quiet_nodes():
+        if unreported is not None:
+            exact_until = min(exact_until, unreported)
+        with node_launch.quiet_nodes():
             rep = simulate(sc, planner, duration, stop=stop, replay=replays)
         m_replay = m if math.isinf(exact_until) else min(m, math.ceil(exact_until / T_S - 1e-6))
         report["replay_compare"] = {
@@ -245,19 +234,6 @@ def run_bus(sc: Scenario, scenario_arg: str, planner: str, *, duration: float,
             "max_abs_position_diff_m": _max_diff(rep, res, received, sc.names, m_replay),
             "faults_replayed": sum(len(r.faults) for r in replays.values())}
     return BusRun(result=res, report=report, samples=got)
-
-
-@contextmanager
-def _quiet_nodes() -> Iterator[None]:
-    """Mute the lock-step reference runs' node warnings (stale inputs): they repeat what the
-    bus run's nodes logged themselves; a failing step still raises."""
-    logger = logging.getLogger("paracoord.node")
-    level = logger.level
-    logger.setLevel(logging.ERROR)
-    try:
-        yield
-    finally:
-        logger.setLevel(level)
 
 
 def _max_diff(ref: UavResult, res: UavResult, received: dict[str, np.ndarray],
