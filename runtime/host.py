@@ -33,7 +33,6 @@ No numerics here, and no scheduling: runners decide when to release and watch.
 from __future__ import annotations
 
 import logging
-import math
 import os
 import socket
 import threading
@@ -257,8 +256,7 @@ class NodeHost:
 
     def _release_after(self, t: float) -> float:
         """The node's first release time after ``t``."""
-        node = self.node
-        return node.release_time(math.floor((t - node.phase_s) / node.period_s) + 1)
+        return self.node.release_time(self.node.release_after(t))
 
     def _timing_fault(self, fault: TimingFault) -> int | None:
         """Count and list (under the lock) a release whose inputs may differ from

@@ -192,6 +192,10 @@ class Node(ABC):
         """Time of release ``k`` (``phase_s + k * period_s``)."""
         return self.phase_s + k * self.period_s
 
+    def release_after(self, t: float) -> int:
+        """Number ``k`` of the first release strictly after ``t``."""
+        return math.floor((t - self.phase_s) / self.period_s) + 1
+
     def start(self, t: float) -> None:  # noqa: B027 - optional hook
         """Called once before the first release at ``t`` (e.g. to reset state)."""
 

@@ -13,7 +13,8 @@ replayed (a sample read ahead of its time, a record that overflowed).
 
 Times are matched within :attr:`TimingReplay.tolerance_s`: the wall-time
 record is converted to lock-step time by :meth:`TimingReplay.from_record`
-(``(t - t0) / scale``), which leaves rounding of the Unix times behind.
+(``(t - t0) / scale``), which leaves rounding of the Unix times behind (1e-5 s
+of wall time, so ``1e-5 / scale`` in lock-step time).
 
 A heartbeat lists only the newest faults (:data:`protocol.status.TIMING_RECORD_WINDOW`);
 :class:`TimingRecords` merges the windows of the heartbeats an observer received
@@ -76,7 +77,8 @@ class TimingReplay:
         ends = [f.release_t for f in faults if f.kind == "read_ahead"]
         if not complete and first_fault_t is not None:
             ends.append(conv(first_fault_t))
-        return cls(faults, min(ends) if ends else None)
+        # Unix stamps carry a few 1e-7 s of rounding, 1 / scale times more in lock-step time.
+        return cls(faults, min(ends) if ends else None, tolerance_s=1e-5 / scale)
 
     def intercept(self, port: str, source: str, t: float) -> tuple[bool, float | None]:
         """What to do with a sample stamped ``t`` from ``source`` on ``port``.

@@ -91,7 +91,7 @@ class WallClockRunner:
 
     def _loop(self) -> None:
         now = self.clock.now()
-        ks = [math.floor((now - h.node.phase_s) / h.node.period_s) + 1 for h in self.hosts]
+        ks = [h.node.release_after(now) for h in self.hosts]
         next_watch = now
         while not self._stop.is_set():
             due = [h.node.release_time(k) for h, k in zip(self.hosts, ks, strict=True)]
