@@ -13,6 +13,14 @@ WORKDIR /src
 COPY . /src
 RUN pip install . && rm -rf /src/build
 
+# The compiled kinks of the local agents (numba), built once here: a fresh container's first
+# agent would otherwise compile them inside its first answers. numba loads a cache only from
+# a directory it may write, hence the permissions.
+ENV NUMBA_CACHE_DIR=/var/cache/paracoord/numba
+RUN mkdir -p "$NUMBA_CACHE_DIR" \
+    && python -c "from agents.qp import kink_kernels; kink_kernels.warm_up()" \
+    && chmod -R a+rwX /var/cache/paracoord
+
 # Zenoh configurations (TLS endpoints templated inside, see docker/tls/README.md).
 COPY docker/zenoh-router.json5 docker/zenoh-client.json5 /etc/paracoord/
 

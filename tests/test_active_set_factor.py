@@ -83,7 +83,7 @@ def _check_projection(kkt: ActiveSetFactor, qp: LocalQP, row: int) -> None:
     np.testing.assert_allclose(proj.Mp, qp.M @ p, atol=1e-9 * scale, rtol=0)
 
 
-@given(seed=st.integers(0, 2**32 - 1), n=st.sampled_from([24, 90]),
+@given(seed=st.integers(0, 2**32 - 1), n=st.sampled_from([24, 90, 200]),
        max_borders=st.sampled_from([3, 24]))
 def test_projections_and_solves_follow_every_change_of_the_active_set(
         seed: int, n: int, max_borders: int) -> None:

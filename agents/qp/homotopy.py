@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agents.qp.kkt import ActiveSetFactor
+from agents.qp.kkt import ActiveSetFactor, kink_kernels
 from agents.qp.local_qp import LocalQP, SingularActiveSetError
 
 __all__ = ["ActiveSetState", "HomotopyError", "PathSegment", "follow", "warm_start_data"]
@@ -206,10 +206,12 @@ def follow(
     direction: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
     refreshed = True
     step = slope = curvature = 0.0
+    dx_max = 0.0
     while True:
         if direction is None:
             dx, dmu = kkt.solve(dg, kkt.active_values(dbl, dbu))
             Cdx, Mdx, _Hdx = qp.images(dx)
+            dx_max = _max_abs(dx)
         else:
             dx, dmu, Cdx, Mdx = direction
         if record:
@@ -234,7 +236,7 @@ def follow(
                 segments[-1].t1 = t
             return ActiveSetState(kkt, x, mu), segments, t, changes
         step, row, joins, upper = rays.ratio_test(kkt, in_active, Cx, Cdx, mu, dmu, t,
-                                                  t_end - t, _max_abs(dx))
+                                                  t_end - t, dx_max)
         if row < 0:
             x = x + (t_end - t) * dx
             mu = mu + (t_end - t) * dmu
@@ -267,25 +269,22 @@ def follow(
             since_refresh = 0
             direction = None
             refreshed = True
+            finite = math.isfinite(float(x.sum()))  # a NaN or an infinity anywhere
         else:
             refreshed = False
-            x = x + step * dx
             mu = mu_bp
             mu[row] = 0.0
-            Cx = Cx + step * Cdx
             # The new direction (and its images) from the old one and the projection of
             # the changed row.
             if joins:
                 rate = (rays.dbu[row] if upper else rays.dbl[row]) - Cdx[row]
                 alpha = rate / proj.cpc
-                dmu = dmu + alpha * proj.q
-                dmu[row] = -alpha
             else:
                 alpha = dmu[row]
-                dmu = dmu + alpha * proj.q
-                dmu[row] = 0.0
-            direction = (dx + alpha * proj.p, dmu, Cdx + alpha * proj.Cp, Mdx + alpha * proj.Mp)
-        if not math.isfinite(float(x.sum())):  # a NaN or an infinity anywhere
+            x, Cx, dx, dmu, Cdx, dx_max, finite = _advance(qp, x, Cx, dx, dmu, Cdx, step, row,
+                                                           alpha, joins, proj)
+            direction = (dx, dmu, Cdx, Mdx + alpha * proj.Mp)
+        if not finite:
             raise HomotopyError("non-finite point after an active-set change")
 
 
@@ -323,6 +322,17 @@ class _RayData:
         holds at its bound (dependent on the active rows) has such a rate, and
         taking it for one made two such rows trade places forever (EPANET ky12, 24 h).
         """
+        if not self.qp.dense:
+            return kink_kernels().ratio_test(
+                in_active, self.fin_up, self.fin_lo, self.bu0, self.bl0, self.dbu, self.dbl,
+                self.moving_bounds, Cx, Cdx, self.dscale, self.qp.row_l1, _RATE_ROUNDING * dx_size,
+                t, room, kkt.active, kkt.upper, self.ineq_rows, mu, dmu)
+        return self.ratio_test_numpy(kkt, in_active, Cx, Cdx, mu, dmu, t, room, dx_size)
+
+    def ratio_test_numpy(self, kkt: ActiveSetFactor, in_active: np.ndarray, Cx: np.ndarray,
+                         Cdx: np.ndarray, mu: np.ndarray, dmu: np.ndarray, t: float,
+                         room: float, dx_size: float = 0.0) -> tuple[float, int, bool, bool]:
+        """:meth:`ratio_test` in numpy (small, dense problems; the reference of the kernel)."""
         absC = np.abs(Cdx)
         tol_rate = 1e-13 * (self.dscale + absC) + (_RATE_ROUNDING * dx_size) * self.qp.row_l1
         inactive = ~in_active
@@ -366,6 +376,29 @@ class _RayData:
         if not np.isfinite(best) or best > room:
             return room, -1, False, False
         return best, row, joins, upper
+
+
+def _advance(qp: LocalQP, x: np.ndarray, Cx: np.ndarray, dx: np.ndarray, dmu: np.ndarray,
+             Cdx: np.ndarray, step: float, row: int, alpha: float, joined: bool,
+             proj: _Projection) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                         np.ndarray, float, bool]:
+    """Move the point by ``step`` along ``dx`` and the direction by ``alpha`` times the
+    changed row's projection.
+
+    Returns ``(x, Cx, dx, dmu, Cdx, max |dx|, finite)``. A sparse problem's arrays change
+    in place (the homotopy owns them); a dense problem's are new.
+    """
+    if qp.dense:
+        x = x + step * dx
+        Cx = Cx + step * Cdx
+        dmu = dmu + alpha * proj.q
+        dmu[row] = -alpha if joined else 0.0
+        dx = dx + alpha * proj.p
+        return (x, Cx, dx, dmu, Cdx + alpha * proj.Cp, _max_abs(dx),
+                math.isfinite(float(x.sum())))
+    dx_max, finite = kink_kernels().advance(x, Cx, dx, dmu, Cdx, step, row, alpha, joined,
+                                            proj.p, proj.q, proj.Cp)
+    return x, Cx, dx, dmu, Cdx, dx_max, finite
 
 
 def _max_abs(v: np.ndarray) -> float:

@@ -23,6 +23,7 @@ active set is a refactorization, not an update. Solves are linear in
 
 from __future__ import annotations
 
+from types import ModuleType
 from typing import NamedTuple
 
 import numpy as np
@@ -297,12 +298,16 @@ class ActiveSetFactor:
         self._base_fixed = np.zeros(qp.n, dtype=bool)
         self._base_fixed[base.F] = True
         cap = self.max_borders + 2
-        self._B = np.zeros((base.size, cap))
-        self._Y = np.zeros((base.size, cap))
+        # Border columns and their base solves stored as rows: contiguous for the products.
+        self._Bt = np.zeros((cap, base.size))
+        self._Yt = np.zeros((cap, base.size))
         self._kind = np.zeros(cap, dtype=np.int64)
         self._idx = np.zeros(cap, dtype=np.int64)
         self._nb = 0
-        self._S = np.zeros((0, 0))
+        #: ``(kind, index)`` of every border, in order (a list: searched at every change).
+        self._keys: list[tuple[int, int]] = []
+        #: The borders' Schur complement in its leading ``nb x nb`` block.
+        self._S = np.zeros((cap, cap))
         self._S_lu: tuple[np.ndarray, np.ndarray] | None = None
         #: ``(stacked row, refactorizations, base solve)`` of the last projection.
         self._base_solve: tuple[int, int, np.ndarray] | None = None
@@ -379,10 +384,19 @@ class ActiveSetFactor:
 
     def _add_border(self, kind: int, index: int) -> None:
         nb = self._nb
-        if nb == self._B.shape[1]:
+        if nb == self._Bt.shape[0]:
             raise RuntimeError("border capacity exceeded")
-        var_columns = self._var_columns(index) if kind == _VAR else None
-        b = self._column(kind, index, var_columns)
+        qp = self.qp
+        if qp.dense:
+            var_columns = self._var_columns(index) if kind == _VAR else None
+            b = self._column(kind, index, var_columns)
+            cross = self._cross(kind, index, var_columns)
+        else:
+            H, G, GT = qp.H, qp.G, qp.GT
+            b, cross = kink_kernels().border_column(
+                kind, index, self.base.size, qp.n, self._base_pos, self._row_pos, H.indptr,
+                H.indices, H.data, G.indptr, G.indices, G.data, GT.indptr, GT.indices,
+                GT.data, nb, self._kind, self._idx, self._hdiag)
         stacked = index if kind == _FIX else self.qp.n + index if kind == _ROW else -1
         cached = self._base_solve
         if stacked >= 0 and cached is not None and cached[0] == stacked \
@@ -391,36 +405,39 @@ class ActiveSetFactor:
             y = cached[2]
         else:
             y = self.base.solve_reduced(b)
-        cross = self._cross(kind, index, var_columns)
-        new = np.empty((nb + 1, nb + 1))
-        new[:nb, :nb] = self._S
-        if nb:
-            new[nb, :nb] = new[:nb, nb] = cross[:nb] - self._B[:, :nb].T @ y
-        new[nb, nb] = cross[nb] - float(b @ y)
-        self._B[:, nb] = b
-        self._Y[:, nb] = y
+        if qp.dense:
+            S = self._S
+            if nb:
+                S[nb, :nb] = S[:nb, nb] = cross[:nb] - self._Bt[:nb] @ y
+            S[nb, nb] = cross[nb] - float(b @ y)
+            self._Bt[nb] = b
+            self._Yt[nb] = y
+        else:
+            kink_kernels().extend_borders(self._S, nb, cross, self._Bt, self._Yt, b, y)
         self._kind[nb] = kind
         self._idx[nb] = index
+        self._keys.append((kind, index))
         self._nb = nb + 1
-        self._S = new
         self._S_lu = None
 
     def _find(self, kind: int, index: int) -> int:
-        nb = self._nb
-        hits = ((self._kind[:nb] == kind) & (self._idx[:nb] == index)).nonzero()[0]
-        return int(hits[0]) if hits.size else -1
+        try:
+            return self._keys.index((kind, index))
+        except ValueError:
+            return -1
 
     def _remove_border(self, k: int) -> None:
         nb = self._nb
         last = nb - 1
         if k != last:
-            for arr in (self._B, self._Y):
-                arr[:, k : last] = arr[:, k + 1 : nb]
+            for arr in (self._Bt, self._Yt):
+                arr[k:last] = arr[k + 1 : nb]
             self._kind[k:last] = self._kind[k + 1 : nb]
             self._idx[k:last] = self._idx[k + 1 : nb]
-        keep = np.ones(nb, dtype=bool)
-        keep[k] = False
-        self._S = self._S[np.ix_(keep, keep)]
+            S = self._S  # numpy buffers the overlapping copies
+            S[k:last, :nb] = S[k + 1 : nb, :nb]
+            S[:last, k:last] = S[:last, k + 1 : nb]
+        del self._keys[k]
         self._nb = last
         self._S_lu = None
 
@@ -434,11 +451,18 @@ class ActiveSetFactor:
             k = self._find(_DROP, row - n)
             self._remove_border(k) if k >= 0 else self._add_border(_ROW, row - n)
         pos = int(self.active.searchsorted(row))
+        bound = row < n
         # Slices, not np.insert: this runs at every kink, and np.insert costs 20 us.
-        self._after_change(
-            np.concatenate([self.active[:pos], np.array([row], dtype=np.int64),
-                            self.active[pos:]]),
-            np.concatenate([self.upper[:pos], np.array([bool(upper)]), self.upper[pos:]]))
+        active = _inserted(self.active, pos, row)
+        sides = _inserted(self.upper, pos, bool(upper) or bool(self.qp.is_eq[row]))
+        if self._nb > self.max_borders:
+            self._rebase(active, sides)
+            return
+        self.active, self.upper = active, sides
+        self._bmask = _inserted(self._bmask, pos, bound)
+        self._known = _inserted(self._known, pos, bound and bool(self._base_fixed[row]))
+        if bound:
+            self._fixed[row] = True
 
     def leave(self, row: int) -> None:
         """Make stacked ``row`` inactive."""
@@ -449,14 +473,18 @@ class ActiveSetFactor:
         else:
             k = self._find(_ROW, row - n)
             self._remove_border(k) if k >= 0 else self._add_border(_DROP, row - n)
-        keep = self.active != row
-        self._after_change(self.active[keep], self.upper[keep])
-
-    def _after_change(self, active: np.ndarray, upper: np.ndarray) -> None:
+        pos = int(self.active.searchsorted(row))
+        if pos == self.active.size or self.active[pos] != row:
+            raise ValueError(f"row {row} is not active")
+        active, sides = _removed(self.active, pos), _removed(self.upper, pos)
         if self._nb > self.max_borders:
-            self._rebase(active, upper)
-        else:
-            self._set_active(active, upper)
+            self._rebase(active, sides)
+            return
+        self.active, self.upper = active, sides
+        self._bmask = _removed(self._bmask, pos)
+        self._known = _removed(self._known, pos)
+        if row < n:
+            self._fixed[row] = False
 
     # -- solves ----------------------------------------------------------------------------------
 
@@ -469,14 +497,19 @@ class ActiveSetFactor:
         nb = self._nb
         if not nb:
             return z0.copy(), np.zeros(0)
+        lu, piv = self._border_lu()
+        rhs = s - self._Bt[:nb] @ z0
+        y, _info = lapack.dgetrs(lu, piv, rhs)
+        return z0 - y @ self._Yt[:nb], y
+
+    def _border_lu(self) -> tuple[np.ndarray, np.ndarray]:
+        """LU factors of the borders' Schur complement (computed once per set of borders)."""
         if self._S_lu is None:
-            lu, piv, info = lapack.dgetrf(self._S)
+            lu, piv, info = lapack.dgetrf(self._S[: self._nb, : self._nb])
             if info != 0:
                 raise np.linalg.LinAlgError("singular borders")
             self._S_lu = (lu, piv)
-        rhs = s - self._B[:, :nb].T @ z0
-        y, info = lapack.dgetrs(self._S_lu[0], self._S_lu[1], rhs)
-        return z0 - self._Y[:, :nb] @ y, y
+        return self._S_lu
 
     def _rhs(self, xrhs: np.ndarray, rowrhs: np.ndarray, fix_values: np.ndarray | None
              ) -> tuple[np.ndarray, np.ndarray]:
@@ -564,6 +597,8 @@ class ActiveSetFactor:
             return self._projection(row)
 
     def _projection(self, row: int) -> RowProjection:
+        if not self.qp.dense:
+            return self._projection_compiled(row)
         qp, n = self.qp, self.qp.n
         a = _stacked_row(qp, row)
         r0, s = self._rhs(a, np.zeros(qp.G.shape[0]), None)
@@ -577,6 +612,26 @@ class ActiveSetFactor:
         fixed = self.active[self._bmask]
         q[fixed] = (a - Hp - qp.GTm @ nu)[fixed]
         return RowProjection(p, q, float(a @ p), Cp, Mp)
+
+    def _projection_compiled(self, row: int) -> RowProjection:
+        """:meth:`_projection` of a sparse problem: the base solve here, the rest compiled."""
+        qp, base, nb = self.qp, self.base, self._nb
+        z0 = self._known_base_solve(row)
+        if z0 is None:
+            a = _stacked_row(qp, row)
+            z0 = base.solve_reduced(np.concatenate([a[base.fi], np.zeros(base.w)]))
+            self._base_solve = (row, self.refactorizations, z0)
+        lu, piv = self._border_lu() if nb else _NO_BORDERS
+        # The transpose of dgetrf's Fortran-ordered factors is C-ordered at every size (a
+        # 1 x 1 array is both): one compiled version of the kernel.
+        lu_t = lu.T if nb else lu
+        img, G, GT = qp.images_operator, qp.G, qp.GT
+        p, q, cpc, Cp, Mp = kink_kernels().project_row(
+            row, qp.n, G.indptr, G.indices, G.data, base.fi, base.gen, z0, nb, self._Bt,
+            self._Yt, lu_t, piv, self._kind, self._idx, self._fixed, self.active[self._bmask],
+            img.indptr, img.indices, img.data, qp.n_rows, qp.M.shape[0], GT.indptr,
+            GT.indices, GT.data)
+        return RowProjection(p, q, float(cpc), Cp, Mp)
 
     def _known_base_solve(self, row: int) -> np.ndarray | None:
         """The base solve of stacked ``row``'s projection where it is known without a solve.
@@ -619,6 +674,41 @@ class ActiveSetFactor:
         if self._nb == 0:
             return self.base.dual_hessian()
         return ReducedKKT(self.qp, self.active, self.upper).dual_hessian()
+
+
+def _inserted(values: np.ndarray, pos: int, value: int | bool) -> np.ndarray:
+    """``values`` with ``value`` inserted at ``pos`` (a new array)."""
+    out = np.empty(values.size + 1, dtype=values.dtype)
+    out[:pos] = values[:pos]
+    out[pos] = value
+    out[pos + 1 :] = values[pos:]
+    return out
+
+
+def _removed(values: np.ndarray, pos: int) -> np.ndarray:
+    """``values`` without entry ``pos`` (a new array)."""
+    return np.concatenate([values[:pos], values[pos + 1 :]])
+
+
+#: The factors passed for an empty Schur complement (unused).
+_NO_BORDERS = (np.zeros((2, 2)), np.zeros(2, dtype=np.int32))
+
+
+_KERNELS: list[ModuleType] = []
+
+
+def kink_kernels() -> ModuleType:
+    """The compiled kernels (:mod:`agents.qp.kink_kernels`), imported on first use.
+
+    numba's import and the load of the cached kernels take most of a second: only the
+    processes that follow a homotopy on a sparse problem pay it. (Kept here after the
+    import: an import statement costs microseconds at every kink.)
+    """
+    if not _KERNELS:
+        from agents.qp import kink_kernels as kernels
+
+        _KERNELS.append(kernels)
+    return _KERNELS[0]
 
 
 def _stacked_row(qp: LocalQP, row: int) -> np.ndarray:

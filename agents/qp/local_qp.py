@@ -57,6 +57,9 @@ class LocalQP:
         if A.shape[1] != n:
             A = sp.csr_matrix((0, n))
         self.n = n
+        #: Small problems keep dense operators and the numpy kinks; larger ones are sparse,
+        #: with the compiled kinks of :mod:`agents.qp.kink_kernels`.
+        self.dense = n <= DENSE_OPERATORS
         self.p, self.m = Aeq.shape[0], A.shape[0]
         self.G = sp.vstack([Aeq, A], format="csr") if self.p + self.m else sp.csr_matrix((0, n))
         # Canonical storage: scipy sorts and merges entries in place on first use of some
@@ -134,6 +137,11 @@ class LocalQP:
     def rows_times(self, x: np.ndarray) -> np.ndarray:
         """Stacked ``C x = [x; G x]``."""
         return self.Cm @ x
+
+    @property
+    def images_operator(self) -> sp.csr_matrix | np.ndarray:
+        """The stacked operator ``[C; M; H]`` of :meth:`images`."""
+        return self._images
 
     def images(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(C x, M x, H x)`` from one product."""

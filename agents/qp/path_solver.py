@@ -39,7 +39,7 @@ from agents.qp.homotopy import (
     follow,
     warm_start_data,
 )
-from agents.qp.kkt import ActiveSetFactor, _stacked_row
+from agents.qp.kkt import ActiveSetFactor, _stacked_row, kink_kernels
 from agents.qp.local_qp import LocalQP, SingularActiveSetError
 from agents.qp.piqp_settings import set_piqp_tolerance
 
@@ -104,6 +104,8 @@ class PathSolver:
         self._ipm = None
         self._guesses: list[tuple[np.ndarray, np.ndarray]] = []
         self._guess_budget: int | None = None
+        if not qp.dense:
+            kink_kernels().warm_up()  # here, not in the first answer's deadline
 
     # -- data ------------------------------------------------------------------------------
 
