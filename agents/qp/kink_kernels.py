@@ -17,7 +17,10 @@ import numba
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["advance", "border_column", "extend_borders", "project_row", "ratio_test", "warm_up"]
+__all__ = [
+    "advance", "border_column", "extend_borders", "project_row", "ratio_test", "solve_point",
+    "solve_rhs", "warm_up",
+]
 
 #: Arrays of every kernel (numba types them by their dtype and layout at the first call).
 Array = np.ndarray
@@ -100,6 +103,127 @@ def ratio_test(in_active: Array, fin_up: Array, fin_lo: Array, bu0: Array, bl0: 
 
 
 @numba.njit(cache=True, nogil=True)
+def _border_solve(z0: Array, s: Array, nb: int, Bt: Array, Yt: Array, lu_t: Array,
+                  piv: Array) -> tuple[Array, Array]:
+    """The bordered system from its base solve ``z0``: ``y = S^-1 (s - B' z0)``,
+    ``z = z0 - Y y`` (``S`` by its transposed LU factors ``lu_t`` and 0-based pivots)."""
+    size = z0.shape[0]
+    z = z0.copy()
+    y = np.zeros(nb)
+    if nb == 0:
+        return z, y
+    for k in range(nb):
+        acc = 0.0
+        for i in range(size):
+            acc += Bt[k, i] * z0[i]
+        y[k] = s[k] - acc
+    for k in range(nb):  # the row interchanges of dgetrf, then L (unit) and U
+        j = piv[k]
+        if j != k:
+            y[k], y[j] = y[j], y[k]
+    for k in range(nb):
+        acc = y[k]
+        for j in range(k):
+            acc -= lu_t[j, k] * y[j]
+        y[k] = acc
+    for k in range(nb - 1, -1, -1):
+        acc = y[k]
+        for j in range(k + 1, nb):
+            acc -= lu_t[j, k] * y[j]
+        y[k] = acc / lu_t[k, k]
+    for k in range(nb):
+        yk = y[k]
+        for i in range(size):
+            z[i] -= Yt[k, i] * yk
+    return z, y
+
+
+@numba.njit(cache=True, nogil=True)
+def solve_rhs(g: Array, h: Array, n: int, active: Array, bmask: Array, known: Array,
+              fi: Array, gen: Array, H_indptr: Array, H_indices: Array, H_data: Array,
+              G_indptr: Array, G_indices: Array, G_data: Array, nb: int, kinds: Array,
+              idx: Array) -> tuple[Array, Array, Array]:
+    """The right-hand sides of :meth:`agents.qp.kkt.ActiveSetFactor._solve` for cost ``g``
+    and active values ``h``: ``(x, r0, s)``, ``x`` holding the values of the variables
+    fixed in the base and still fixed, ``r0`` the base system's side, ``s`` the borders'."""
+    m = G_indptr.shape[0] - 1
+    x = np.zeros(n)
+    values = np.zeros(n)
+    rowvals = np.zeros(m)
+    for k in range(active.shape[0]):
+        j = active[k]
+        if known[k]:
+            x[j] = h[k]
+        if bmask[k]:
+            values[j] = h[k]
+        else:
+            rowvals[j - n] = h[k]
+    xr = np.empty(n)
+    for i in range(n):
+        acc = 0.0
+        for e in range(H_indptr[i], H_indptr[i + 1]):
+            acc += H_data[e] * x[H_indices[e]]
+        xr[i] = -(g[i] + acc)
+    rr = np.empty(m)
+    for i in range(m):
+        acc = 0.0
+        for e in range(G_indptr[i], G_indptr[i + 1]):
+            acc += G_data[e] * x[G_indices[e]]
+        rr[i] = rowvals[i] - acc
+    nf = fi.shape[0]
+    r0 = np.empty(nf + gen.shape[0])
+    for i in range(nf):
+        r0[i] = xr[fi[i]]
+    for i in range(gen.shape[0]):
+        r0[nf + i] = rr[gen[i]]
+    s = np.zeros(nb)
+    for k in range(nb):
+        if kinds[k] == _VAR:
+            s[k] = xr[idx[k]]
+        elif kinds[k] == _ROW:
+            s[k] = rr[idx[k]]
+        elif kinds[k] == 0:  # fix
+            s[k] = values[idx[k]]
+    return x, r0, s
+
+
+@numba.njit(cache=True, nogil=True)
+def solve_point(z0: Array, s: Array, x: Array, g: Array, n: int, n_rows: int, active: Array,
+                bmask: Array, fi: Array, gen: Array, nb: int, Bt: Array, Yt: Array,
+                lu_t: Array, piv: Array, kinds: Array, idx: Array, H_indptr: Array,
+                H_indices: Array, H_data: Array, GT_indptr: Array, GT_indices: Array,
+                GT_data: Array) -> tuple[Array, Array]:
+    """The point and the signed stacked multipliers of :meth:`agents.qp.kkt.ActiveSetFactor.
+    _solve` from the base solve ``z0`` of :func:`solve_rhs`'s ``r0`` (``x`` in place)."""
+    z, y = _border_solve(z0, s, nb, Bt, Yt, lu_t, piv)
+    nf = fi.shape[0]
+    for i in range(nf):
+        x[fi[i]] = z[i]
+    mu = np.zeros(n_rows)
+    for i in range(gen.shape[0]):
+        mu[n + gen[i]] = z[nf + i]
+    for k in range(nb):
+        if kinds[k] == _VAR:
+            x[idx[k]] = y[k]
+        elif kinds[k] == _ROW:
+            mu[n + idx[k]] = y[k]
+        elif kinds[k] == _DROP:
+            mu[n + idx[k]] = 0.0
+    for k in range(active.shape[0]):
+        if not bmask[k]:
+            continue
+        j = active[k]
+        hx = 0.0
+        for e in range(H_indptr[j], H_indptr[j + 1]):
+            hx += H_data[e] * x[H_indices[e]]
+        gtn = 0.0
+        for e in range(GT_indptr[j], GT_indptr[j + 1]):
+            gtn += GT_data[e] * mu[n + GT_indices[e]]
+        mu[j] = -(hx + g[j] + gtn)
+    return x, mu
+
+
+@numba.njit(cache=True, nogil=True)
 def project_row(row: int, n: int, G_indptr: Array, G_indices: Array, G_data: Array,
                 fi: Array, gen: Array, z0: Array, nb: int, Bt: Array, Yt: Array, lu_t: Array,
                 piv: Array, kinds: Array, idx: Array, fixed: Array, fixed_rows: Array,
@@ -123,33 +247,11 @@ def project_row(row: int, n: int, G_indptr: Array, G_indices: Array, G_data: Arr
         for k in range(G_indptr[r], G_indptr[r + 1]):
             a[G_indices[k]] = G_data[k]
     nf = fi.shape[0]
-    size = z0.shape[0]
-    z = z0.copy()
-    y = np.zeros(nb)
-    if nb:
-        for k in range(nb):
-            acc = 0.0
-            for i in range(size):
-                acc += Bt[k, i] * z0[i]
-            y[k] = (a[idx[k]] if kinds[k] == _VAR else 0.0) - acc
-        for k in range(nb):  # the row interchanges of dgetrf, then L (unit) and U
-            j = piv[k]
-            if j != k:
-                y[k], y[j] = y[j], y[k]
-        for k in range(nb):
-            acc = y[k]
-            for j in range(k):
-                acc -= lu_t[j, k] * y[j]
-            y[k] = acc
-        for k in range(nb - 1, -1, -1):
-            acc = y[k]
-            for j in range(k + 1, nb):
-                acc -= lu_t[j, k] * y[j]
-            y[k] = acc / lu_t[k, k]
-        for k in range(nb):
-            yk = y[k]
-            for i in range(size):
-                z[i] -= Yt[k, i] * yk
+    s = np.zeros(nb)
+    for k in range(nb):
+        if kinds[k] == _VAR:
+            s[k] = a[idx[k]]
+    z, y = _border_solve(z0, s, nb, Bt, Yt, lu_t, piv)
     p = np.zeros(n)
     for i in range(nf):
         p[fi[i]] = z[i]
@@ -313,5 +415,9 @@ def warm_up() -> None:
     border_column(0, 0, 2, 2, i2, none, img.indptr, img.indices, img.data, G.indptr,
                   G.indices, G.data, GT.indptr, GT.indices, GT.data, 0, i2, i2, f2)
     extend_borders(m2, 0, f2, m2, m2, f2, f2)
+    x, _r0, s0 = solve_rhs(f2, f2, 2, i2, b2, b2, i2, none, img.indptr, img.indices, img.data,
+                           G.indptr, G.indices, G.data, 0, i2, i2)
+    solve_point(f2, s0, x, f2, 2, 2, i2, b2, i2, none, 0, m2, m2, lu_t, piv, i2, i2,
+                img.indptr, img.indices, img.data, GT.indptr, GT.indices, GT.data)
     advance(f2, f2, f2, f2, f2, 0.0, 0, 0.0, False, f2, f2, f2)
     _WARM.append(True)

@@ -560,6 +560,9 @@ class ActiveSetFactor:
 
     def _solve(self, g: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         qp, n = self.qp, self.qp.n
+        if not qp.dense:
+            return self._solve_compiled(np.ascontiguousarray(g, dtype=float),
+                                        np.ascontiguousarray(h, dtype=float))
         bmask = self._bmask
         x = np.zeros(n)
         known = self.active[self._known]
@@ -576,6 +579,21 @@ class ActiveSetFactor:
         fixed = self.active[bmask]
         mu[fixed] = -(qp.Hm @ x + g + qp.GTm @ nu)[fixed]
         return x, mu
+
+    def _solve_compiled(self, g: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_solve` of a sparse problem: the base solve here, the rest compiled."""
+        qp, base, nb = self.qp, self.base, self._nb
+        kernels = kink_kernels()
+        H, G, GT = qp.H, qp.G, qp.GT
+        x, r0, s = kernels.solve_rhs(g, h, qp.n, self.active, self._bmask, self._known, base.fi,
+                                     base.gen, H.indptr, H.indices, H.data, G.indptr,
+                                     G.indices, G.data, nb, self._kind, self._idx)
+        z0 = base.solve_reduced(r0)
+        lu, piv = self._border_lu() if nb else _NO_BORDERS
+        return kernels.solve_point(z0, s, x, g, qp.n, qp.n_rows, self.active, self._bmask,
+                                   base.fi, base.gen, nb, self._Bt, self._Yt,
+                                   lu.T if nb else lu, piv, self._kind, self._idx, H.indptr,
+                                   H.indices, H.data, GT.indptr, GT.indices, GT.data)
 
     def projection(self, row: int) -> tuple[np.ndarray, float]:
         """``p = P c`` of stacked ``row`` for the current active set, and ``c' P c``."""
