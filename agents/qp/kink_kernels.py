@@ -290,6 +290,20 @@ def project_row(row: int, n: int, G_indptr: Array, G_indices: Array, G_data: Arr
 
 
 @numba.njit(cache=True, nogil=True)
+def _scatter(indptr: Array, indices: Array, data: Array, i: int, size: int, pos: Array,
+             b: Array) -> Array:
+    """Row ``i`` of a CSR matrix as a dense vector of ``size``; each entry ``j`` also goes to
+    ``b[pos[j]]`` where ``pos[j] >= 0``."""
+    dense = np.zeros(size)
+    for k in range(indptr[i], indptr[i + 1]):
+        j = indices[k]
+        dense[j] = data[k]
+        if pos[j] >= 0:
+            b[pos[j]] = data[k]
+    return dense
+
+
+@numba.njit(cache=True, nogil=True)
 def border_column(kind: int, index: int, size: int, n: int, base_pos: Array, row_pos: Array,
                   H_indptr: Array, H_indices: Array, H_data: Array, G_indptr: Array,
                   G_indices: Array, G_data: Array, GT_indptr: Array, GT_indices: Array,
@@ -309,28 +323,14 @@ def border_column(kind: int, index: int, size: int, n: int, base_pos: Array, row
     elif kind == _DROP:
         b[row_pos[index]] = 1.0
     elif kind == _ROW:
-        row = np.zeros(n)
-        for k in range(G_indptr[index], G_indptr[index + 1]):
-            j = G_indices[k]
-            row[j] = G_data[k]
-            if base_pos[j] >= 0:
-                b[base_pos[j]] = G_data[k]
+        row = _scatter(G_indptr, G_indices, G_data, index, n, base_pos, b)
         for k in range(nb):
             if kinds[k] == _VAR:
                 cross[k] = row[idx[k]]
     else:  # var
-        col_h = np.zeros(n)
-        for k in range(H_indptr[index], H_indptr[index + 1]):
-            j = H_indices[k]
-            col_h[j] = H_data[k]
-            if base_pos[j] >= 0:
-                b[base_pos[j]] = H_data[k]
-        col_g = np.zeros(G_indptr.shape[0] - 1)
-        for k in range(GT_indptr[index], GT_indptr[index + 1]):
-            r = GT_indices[k]
-            col_g[r] = GT_data[k]
-            if row_pos[r] >= 0:
-                b[row_pos[r]] = GT_data[k]
+        col_h = _scatter(H_indptr, H_indices, H_data, index, n, base_pos, b)
+        col_g = _scatter(GT_indptr, GT_indices, GT_data, index, G_indptr.shape[0] - 1, row_pos,
+                         b)
         for k in range(nb):
             if kinds[k] == _VAR:
                 cross[k] = col_h[idx[k]]
