@@ -511,6 +511,18 @@ class ActiveSetFactor:
             self._S_lu = (lu, piv)
         return self._S_lu
 
+    def _border_lu_kernel(self) -> tuple[np.ndarray, np.ndarray]:
+        """The borders' LU factors as the kernels take them: transposed, and a placeholder
+        when there are no borders.
+
+        The transpose of dgetrf's Fortran-ordered factors is C-ordered at every size (a
+        1 x 1 array is both orders): one compiled version of each kernel.
+        """
+        if not self._nb:
+            return _NO_BORDERS
+        lu, piv = self._border_lu()
+        return lu.T, piv
+
     def _rhs(self, xrhs: np.ndarray, rowrhs: np.ndarray, fix_values: np.ndarray | None
              ) -> tuple[np.ndarray, np.ndarray]:
         base, nb = self.base, self._nb
@@ -589,11 +601,11 @@ class ActiveSetFactor:
                                      base.gen, H.indptr, H.indices, H.data, G.indptr,
                                      G.indices, G.data, nb, self._kind, self._idx)
         z0 = base.solve_reduced(r0)
-        lu, piv = self._border_lu() if nb else _NO_BORDERS
+        lu_t, piv = self._border_lu_kernel()
         return kernels.solve_point(z0, s, x, g, qp.n, qp.n_rows, self.active, self._bmask,
-                                   base.fi, base.gen, nb, self._Bt, self._Yt,
-                                   lu.T if nb else lu, piv, self._kind, self._idx, H.indptr,
-                                   H.indices, H.data, GT.indptr, GT.indices, GT.data)
+                                   base.fi, base.gen, nb, self._Bt, self._Yt, lu_t, piv,
+                                   self._kind, self._idx, H.indptr, H.indices, H.data,
+                                   GT.indptr, GT.indices, GT.data)
 
     def projection(self, row: int) -> tuple[np.ndarray, float]:
         """``p = P c`` of stacked ``row`` for the current active set, and ``c' P c``."""
@@ -639,10 +651,7 @@ class ActiveSetFactor:
             a = _stacked_row(qp, row)
             z0 = base.solve_reduced(np.concatenate([a[base.fi], np.zeros(base.w)]))
             self._base_solve = (row, self.refactorizations, z0)
-        lu, piv = self._border_lu() if nb else _NO_BORDERS
-        # The transpose of dgetrf's Fortran-ordered factors is C-ordered at every size (a
-        # 1 x 1 array is both): one compiled version of the kernel.
-        lu_t = lu.T if nb else lu
+        lu_t, piv = self._border_lu_kernel()
         img, G, GT = qp.images_operator, qp.G, qp.GT
         p, q, cpc, Cp, Mp = kink_kernels().project_row(
             row, qp.n, G.indptr, G.indices, G.data, base.fi, base.gen, z0, nb, self._Bt,
