@@ -1,9 +1,10 @@
 """Compiled kernels of a homotopy's kinks on sparse local QPs (pure numerics).
 
-A kink of :func:`agents.qp.homotopy.follow` is a ratio test over all stacked rows and
-the projection of the row that changes; in numpy each is some twenty calls of a few
-microseconds, more than their arithmetic. Each kernel here is one loop (numba,
-compiled on first use and cached beside this file); the LAPACK solves with the
+A kink of :func:`agents.qp.homotopy.follow` is a ratio test over all stacked rows, a
+change of the bordered factorization, the projection of the row that changes and a
+step along the ray, with a KKT solve now and then; in numpy each is some twenty calls
+of a few microseconds, more than their arithmetic. Each kernel here is one loop
+(numba, compiled on first use and cached beside this file); the LAPACK solves with the
 banded base factorization stay with scipy. The numpy versions in
 :mod:`agents.qp.homotopy` and :mod:`agents.qp.kkt` serve the small, dense problems
 and are the reference of the tests.
@@ -17,6 +18,11 @@ import numba
 import numpy as np
 import scipy.sparse as sp
 
+from agents.qp.kkt import BORDER_DROP as _DROP
+from agents.qp.kkt import BORDER_FIX as _FIX
+from agents.qp.kkt import BORDER_ROW as _ROW
+from agents.qp.kkt import BORDER_VAR as _VAR
+
 __all__ = [
     "advance", "border_column", "extend_borders", "project_row", "ratio_test", "solve_point",
     "solve_rhs", "warm_up",
@@ -25,8 +31,6 @@ __all__ = [
 #: Arrays of every kernel (numba types them by their dtype and layout at the first call).
 Array = np.ndarray
 
-#: Border kinds of :class:`agents.qp.kkt.ActiveSetFactor` (the same numbers; fix is 0).
-_VAR, _ROW, _DROP = 1, 2, 3
 
 
 @numba.njit(cache=True, nogil=True)
@@ -103,6 +107,36 @@ def ratio_test(in_active: Array, fin_up: Array, fin_lo: Array, bu0: Array, bl0: 
 
 
 @numba.njit(cache=True, nogil=True)
+def _row_dot(indptr: Array, indices: Array, data: Array, i: int, v: Array) -> float:
+    """Row ``i`` of a CSR matrix times ``v`` (its entries in stored order, as scipy sums)."""
+    acc = 0.0
+    for k in range(indptr[i], indptr[i + 1]):
+        acc += data[k] * v[indices[k]]
+    return acc
+
+
+@numba.njit(cache=True, nogil=True)
+def _assemble(z: Array, y: Array, fi: Array, gen: Array, nb: int, kinds: Array, idx: Array,
+              x: Array, m: int) -> Array:
+    """The bordered solution ``(z, y)`` as a point (into ``x``) and row multipliers ``nu``
+    (returned): :meth:`agents.qp.kkt.ActiveSetFactor._assemble`."""
+    nf = fi.shape[0]
+    for i in range(nf):
+        x[fi[i]] = z[i]
+    nu = np.zeros(m)
+    for i in range(gen.shape[0]):
+        nu[gen[i]] = z[nf + i]
+    for k in range(nb):
+        if kinds[k] == _VAR:
+            x[idx[k]] = y[k]
+        elif kinds[k] == _ROW:
+            nu[idx[k]] = y[k]
+        elif kinds[k] == _DROP:
+            nu[idx[k]] = 0.0
+    return nu
+
+
+@numba.njit(cache=True, nogil=True)
 def _border_solve(z0: Array, s: Array, nb: int, Bt: Array, Yt: Array, lu_t: Array,
                   piv: Array) -> tuple[Array, Array]:
     """The bordered system from its base solve ``z0``: ``y = S^-1 (s - B' z0)``,
@@ -160,16 +194,10 @@ def solve_rhs(g: Array, h: Array, n: int, active: Array, bmask: Array, known: Ar
             rowvals[j - n] = h[k]
     xr = np.empty(n)
     for i in range(n):
-        acc = 0.0
-        for e in range(H_indptr[i], H_indptr[i + 1]):
-            acc += H_data[e] * x[H_indices[e]]
-        xr[i] = -(g[i] + acc)
+        xr[i] = -(g[i] + _row_dot(H_indptr, H_indices, H_data, i, x))
     rr = np.empty(m)
     for i in range(m):
-        acc = 0.0
-        for e in range(G_indptr[i], G_indptr[i + 1]):
-            acc += G_data[e] * x[G_indices[e]]
-        rr[i] = rowvals[i] - acc
+        rr[i] = rowvals[i] - _row_dot(G_indptr, G_indices, G_data, i, x)
     nf = fi.shape[0]
     r0 = np.empty(nf + gen.shape[0])
     for i in range(nf):
@@ -182,7 +210,7 @@ def solve_rhs(g: Array, h: Array, n: int, active: Array, bmask: Array, known: Ar
             s[k] = xr[idx[k]]
         elif kinds[k] == _ROW:
             s[k] = rr[idx[k]]
-        elif kinds[k] == 0:  # fix
+        elif kinds[k] == _FIX:
             s[k] = values[idx[k]]
     return x, r0, s
 
@@ -196,30 +224,14 @@ def solve_point(z0: Array, s: Array, x: Array, g: Array, n: int, n_rows: int, ac
     """The point and the signed stacked multipliers of :meth:`agents.qp.kkt.ActiveSetFactor.
     _solve` from the base solve ``z0`` of :func:`solve_rhs`'s ``r0`` (``x`` in place)."""
     z, y = _border_solve(z0, s, nb, Bt, Yt, lu_t, piv)
-    nf = fi.shape[0]
-    for i in range(nf):
-        x[fi[i]] = z[i]
+    nu = _assemble(z, y, fi, gen, nb, kinds, idx, x, n_rows - n)
     mu = np.zeros(n_rows)
-    for i in range(gen.shape[0]):
-        mu[n + gen[i]] = z[nf + i]
-    for k in range(nb):
-        if kinds[k] == _VAR:
-            x[idx[k]] = y[k]
-        elif kinds[k] == _ROW:
-            mu[n + idx[k]] = y[k]
-        elif kinds[k] == _DROP:
-            mu[n + idx[k]] = 0.0
+    mu[n:] = nu
     for k in range(active.shape[0]):
-        if not bmask[k]:
-            continue
-        j = active[k]
-        hx = 0.0
-        for e in range(H_indptr[j], H_indptr[j + 1]):
-            hx += H_data[e] * x[H_indices[e]]
-        gtn = 0.0
-        for e in range(GT_indptr[j], GT_indptr[j + 1]):
-            gtn += GT_data[e] * mu[n + GT_indices[e]]
-        mu[j] = -(hx + g[j] + gtn)
+        if bmask[k]:
+            j = active[k]
+            hx = _row_dot(H_indptr, H_indices, H_data, j, x)
+            mu[j] = -(hx + g[j] + _row_dot(GT_indptr, GT_indices, GT_data, j, nu))
     return x, mu
 
 
@@ -246,43 +258,25 @@ def project_row(row: int, n: int, G_indptr: Array, G_indices: Array, G_data: Arr
         r = row - n
         for k in range(G_indptr[r], G_indptr[r + 1]):
             a[G_indices[k]] = G_data[k]
-    nf = fi.shape[0]
     s = np.zeros(nb)
     for k in range(nb):
         if kinds[k] == _VAR:
             s[k] = a[idx[k]]
     z, y = _border_solve(z0, s, nb, Bt, Yt, lu_t, piv)
     p = np.zeros(n)
-    for i in range(nf):
-        p[fi[i]] = z[i]
-    nu = np.zeros(G_indptr.shape[0] - 1)
-    for i in range(gen.shape[0]):
-        nu[gen[i]] = z[nf + i]
-    for k in range(nb):
-        if kinds[k] == _VAR:
-            p[idx[k]] = y[k]
-        elif kinds[k] == _ROW:
-            nu[idx[k]] = y[k]
-        elif kinds[k] == _DROP:
-            nu[idx[k]] = 0.0
+    nu = _assemble(z, y, fi, gen, nb, kinds, idx, p, G_indptr.shape[0] - 1)
     for i in range(n):
         if fixed[i]:
             p[i] = 0.0
-    out = np.zeros(img_indptr.shape[0] - 1)
+    out = np.empty(img_indptr.shape[0] - 1)
     for i in range(out.shape[0]):
-        acc = 0.0
-        for k in range(img_indptr[i], img_indptr[i + 1]):
-            acc += img_data[k] * p[img_indices[k]]
-        out[i] = acc
+        out[i] = _row_dot(img_indptr, img_indices, img_data, i, p)
     q = np.zeros(n_rows)
     q[n:] = nu
     h0 = n_rows + n_coupling
     for k in range(fixed_rows.shape[0]):
         j = fixed_rows[k]
-        acc = 0.0
-        for e in range(GT_indptr[j], GT_indptr[j + 1]):
-            acc += GT_data[e] * nu[GT_indices[e]]
-        q[j] = a[j] - out[h0 + j] - acc
+        q[j] = a[j] - out[h0 + j] - _row_dot(GT_indptr, GT_indices, GT_data, j, nu)
     cpc = 0.0
     for i in range(n):
         cpc += a[i] * p[i]
@@ -318,7 +312,7 @@ def border_column(kind: int, index: int, size: int, n: int, base_pos: Array, row
     """
     b = np.zeros(size)
     cross = np.zeros(nb + 1)
-    if kind == 0:  # fix
+    if kind == _FIX:
         b[base_pos[index]] = 1.0
     elif kind == _DROP:
         b[row_pos[index]] = 1.0

@@ -33,7 +33,10 @@ from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from agents.qp.local_qp import LocalQP, SingularActiveSetError
 
-__all__ = ["ActiveSetFactor", "ReducedKKT", "RowProjection"]
+__all__ = [
+    "BORDER_DROP", "BORDER_FIX", "BORDER_ROW", "BORDER_VAR", "ActiveSetFactor", "ReducedKKT",
+    "RowProjection", "kink_kernels",
+]
 
 #: Relative pivot of the banded LU below which the active rows count as dependent.
 _SINGULAR_PIVOT = 1e-12
@@ -221,7 +224,9 @@ class ReducedKKT:
         return Q
 
 
-_FIX, _VAR, _ROW, _DROP = 0, 1, 2, 3
+#: Kinds of the borders of :class:`ActiveSetFactor` (the compiled kernels use the same).
+BORDER_FIX, BORDER_VAR, BORDER_ROW, BORDER_DROP = 0, 1, 2, 3
+_FIX, _VAR, _ROW, _DROP = BORDER_FIX, BORDER_VAR, BORDER_ROW, BORDER_DROP
 
 
 class RowProjection(NamedTuple):

@@ -85,7 +85,7 @@ class LocalQP:
         self.set_hessian(H)
         # Operators of the hot paths: dense for small problems, where the overhead of a
         # sparse product (about 10 us) is many times its work.
-        dense = n <= DENSE_OPERATORS
+        dense = self.dense
         self.Gm = self.G.toarray() if dense else self.G
         self.GTm = self.GT.toarray() if dense else self.GT
         self.Mm = self.M.toarray() if dense else self.M
@@ -99,7 +99,7 @@ class LocalQP:
         self.H = sp.csr_matrix(H, dtype=float)
         #: ``max |diag H|`` (floored above zero): the curvature scale of the dependence test.
         self.h_diag_max = max(float(np.max(np.abs(self.H.diagonal()), initial=0.0)), 1e-300)
-        self.Hm = self.H.toarray() if self.H.shape[0] <= DENSE_OPERATORS else self.H
+        self.Hm = self.H.toarray() if self.dense else self.H
         Hc = self.H.tocoo()
         self._H_coo = (Hc.row.astype(np.int64), Hc.col.astype(np.int64), Hc.data)
         self._stack_operators()
@@ -108,8 +108,7 @@ class LocalQP:
         # One product instead of several: a sparse product costs scipy about 6 us of
         # dispatch before its few microseconds of work, and a homotopy makes several per
         # kink with the same vector.
-        n = self.n
-        dense = n <= DENSE_OPERATORS
+        n, dense = self.n, self.dense
         C = sp.vstack([sp.identity(n, format="csr"), self.G], format="csr")
         images = sp.vstack([C, self.M, self.H], format="csr")
         self.Cm = C.toarray() if dense else C
