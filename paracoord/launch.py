@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from coordinator.result import SolveResult
+from paracoord.cli_args import nonnegative_int, port_number, positive_float, positive_int
 from protocol.problem import CoupledProblem
 
 __all__ = [
@@ -94,10 +95,11 @@ def register_family(family: Family) -> None:
 
 
 def _random_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--subsystems", "-s", type=int, default=4, help="Subproblems (default 4).")
-    parser.add_argument("--size", type=int, default=10, help="Variables per subproblem "
+    parser.add_argument("--subsystems", "-s", type=positive_int, default=4,
+                        help="Subproblems (default 4).")
+    parser.add_argument("--size", type=positive_int, default=10, help="Variables per subproblem "
                         "(default 10).")
-    parser.add_argument("--coupling", type=int, default=None,
+    parser.add_argument("--coupling", type=nonnegative_int, default=None,
                         help="Coupling rows (default: 2 per subproblem).")
     parser.add_argument("--seed", type=int, default=0, help="Seed (default 0).")
     parser.add_argument("--kind", default="generic", help="Generator kind (default generic).")
@@ -129,11 +131,11 @@ def _water_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--network-file", default=None, metavar="FILE",
                         help="A paracoord-water/1 file (paracoord water import) or an EPANET "
                         ".inp; overrides --network.")
-    parser.add_argument("--scale", type=int, default=1,
+    parser.add_argument("--scale", type=positive_int, default=1,
                         help="Copies of the Barcelona-size network (default 1).")
-    parser.add_argument("--horizon", type=int, default=24, help="MPC horizon in hours "
+    parser.add_argument("--horizon", type=positive_int, default=24, help="MPC horizon in hours "
                         "(default 24).")
-    parser.add_argument("--groups", type=int, default=None,
+    parser.add_argument("--groups", type=positive_int, default=None,
                         help="Local MPC agents (tank groups; default: one per agent process).")
     parser.add_argument("--seed", type=int, default=0, help="Network generator seed.")
 
@@ -547,22 +549,22 @@ def result_table(outcome: LaunchOutcome, problem: CoupledProblem) -> str:
 
 def add_launch_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags shared by every ``paracoord launch FAMILY``."""
-    parser.add_argument("--agents", "-a", type=int, default=2,
+    parser.add_argument("--agents", "-a", type=positive_int, default=2,
                         help="Agent processes (default 2).")
-    parser.add_argument("--ids-per-agent", type=int, default=None,
+    parser.add_argument("--ids-per-agent", type=positive_int, default=None,
                         help="Agent ids per process (default: one subproblem per id).")
     parser.add_argument("--deployment", "-d", default=None,
                         help="Deployment name (default: a fresh unique one).")
-    parser.add_argument("--port", type=int, default=None,
+    parser.add_argument("--port", type=port_number, default=None,
                         help="Router port on 127.0.0.1 (default: a free one).")
     parser.add_argument("--json", action="store_true",
                         help="Print the result as one JSON object instead of a table.")
     parser.add_argument("--progress", dest="progress", action="store_true", default=None,
                         help="Show a progress bar (default when stderr is a terminal).")
     parser.add_argument("--no-progress", dest="progress", action="store_false")
-    parser.add_argument("--timeout", type=float, default=600.0, metavar="SECONDS",
+    parser.add_argument("--timeout", type=positive_float, default=600.0, metavar="SECONDS",
                         help="Deadline of the solve (default 600 s).")
-    parser.add_argument("--request-timeout", type=float, default=30.0, metavar="SECONDS",
+    parser.add_argument("--request-timeout", type=positive_float, default=30.0, metavar="SECONDS",
                         help="Deadline of one request to an agent (default 30 s).")
     parser.add_argument("--hold", action="store_true",
                         help="Keep everything running after the solve until Ctrl-C.")

@@ -130,3 +130,64 @@ def test_help_lists_every_command(prefix):
     for name in COMMANDS[prefix]:
         assert f"    {name}" in text, (prefix, name)
         assert "usage: paracoord" in _help(*prefix, name), (prefix, name)
+
+
+#: Numeric flags whose bad values must stop the command before it starts anything: each
+#: was accepted before (``launch --port 99999`` hung until its deadline, ``bench bus
+#: --agents 0`` ran, ``solve --tol nan`` ran ADMM to its round limit).
+BAD_NUMBERS = [
+    (["solve", "p.json", "--tol", "nan"], "--tol"),
+    (["solve", "p.json", "--tol", "-1"], "--tol"),
+    (["bench", "bus", "--agents", "0"], "--agents"),
+    (["bench", "bus", "--segments", "-1"], "--segments"),
+    (["bench", "bus", "--max-seconds", "inf"], "--max-seconds"),
+    (["bench", "water", "--workers", "0"], "--workers"),
+    (["bench", "random", "--tol", "0"], "--tol"),
+    (["bench", "uav", "--duration", "0"], "--duration"),
+    (["launch", "random", "--subsystems", "0"], "--subsystems"),
+    (["launch", "random", "--coupling", "-1"], "--coupling"),
+    (["launch", "random", "--port", "99999"], "--port"),
+    (["launch", "water", "--horizon", "0"], "--horizon"),
+    (["launch", "random", "--timeout", "-5"], "--timeout"),
+    (["submit", "--status", "--discover-timeout", "0"], "--discover-timeout"),
+    (["submit", "--status", "--agents", "0"], "--agents"),
+    (["nodes", "demo", "--duration", "-1"], "--duration"),
+    (["hier", "simulate", "--controller", "himpc", "--speed", "0"], "--speed"),
+    (["uav", "simulate", "--speed", "-2"], "--speed"),
+    (["security", "init", "d", "-d", "x", "--days", "0"], "--days"),
+    (["chaos", "--budget", "0"], "--budget"),
+]
+
+
+@pytest.mark.parametrize(("argv", "flag"), BAD_NUMBERS, ids=[" ".join(a) for a, _ in BAD_NUMBERS])
+def test_bad_numbers_are_refused_by_the_parser(argv, flag, capsys):
+    from paracoord.cli import build_parser
+
+    with pytest.raises(SystemExit) as info:
+        build_parser().parse_args(argv)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument {flag}" in err, err
+    assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("text", ["0.5", "3", "1e-9"])
+def test_positive_numbers_are_accepted(text):
+    from paracoord.cli_args import nonnegative_float, positive_float
+
+    assert positive_float(text) == float(text)
+    assert nonnegative_float(text) == float(text)
+
+
+def test_number_types_draw_their_lines():
+    import argparse as ap
+
+    from paracoord.cli_args import nonnegative_float, nonnegative_int, port_number
+
+    assert nonnegative_int("0") == 0 and nonnegative_float("0") == 0.0
+    assert port_number("1") == 1 and port_number("65535") == 65535
+    for fn, text in [(nonnegative_int, "-1"), (nonnegative_int, "1.5"), (port_number, "0"),
+                     (port_number, "65536"), (nonnegative_float, "-0.1"),
+                     (nonnegative_float, "nan")]:
+        with pytest.raises(ap.ArgumentTypeError):
+            fn(text)

@@ -39,6 +39,8 @@ from typing import Any
 
 import numpy as np
 
+from paracoord.cli_args import nonnegative_int, positive_float, positive_int
+
 __all__ = ["add_bench_arguments", "run_bench", "run_bench_cli"]
 
 ECHO_ID = "echo"
@@ -47,32 +49,32 @@ ECHO_ID = "echo"
 def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags of ``paracoord bench bus``."""
     parser.add_argument("--json", action="store_true", help="Print one JSON object.")
-    parser.add_argument("--requests", type=int, default=300,
+    parser.add_argument("--requests", type=positive_int, default=300,
                         help="Requests per latency / throughput loop (default 300).")
-    parser.add_argument("--window", type=int, default=8,
+    parser.add_argument("--window", type=positive_int, default=8,
                         help="Requests in flight in the throughput loop (default 8).")
-    parser.add_argument("--lambda-size", type=int, default=64, metavar="T",
+    parser.add_argument("--lambda-size", type=positive_int, default=64, metavar="T",
                         help="Lambda components of the echo reply (default 64).")
-    parser.add_argument("--segments", type=int, default=10, metavar="S",
+    parser.add_argument("--segments", type=nonnegative_int, default=10, metavar="S",
                         help="Segments of the echo reply: the agent's dual along a ray "
                         "with S - 1 kinks (default 10).")
-    parser.add_argument("--subsystems", type=int, default=8,
+    parser.add_argument("--subsystems", type=positive_int, default=8,
                         help="Subproblems of the end-to-end problem (default 8).")
-    parser.add_argument("--size", type=int, default=300,
+    parser.add_argument("--size", type=positive_int, default=300,
                         help="Variables per subproblem (default 300: Barcelona-like size).")
-    parser.add_argument("--coupling", type=int, default=200,
+    parser.add_argument("--coupling", type=nonnegative_int, default=200,
                         help="Coupling rows (default 200).")
     parser.add_argument("--seed", type=int, default=0, help="Seed (default 0).")
     parser.add_argument("--network", choices=("random", "dwn3", "medium", "barcelona"),
                         default="random",
                         help="End-to-end problem: random (default) or a water-network MPC QP "
                         "in --subsystems tank groups.")
-    parser.add_argument("--horizon", type=int, default=10,
+    parser.add_argument("--horizon", type=positive_int, default=10,
                         help="MPC horizon of a water problem (default 10 h).")
-    parser.add_argument("--agents", type=int, default=None,
+    parser.add_argument("--agents", type=positive_int, default=None,
                         help="Agent processes of the end-to-end solve (default: one per "
                         "subproblem).")
-    parser.add_argument("--max-seconds", type=float, default=30.0,
+    parser.add_argument("--max-seconds", type=positive_float, default=30.0,
                         help="Time bound of each measurement loop (default 30 s).")
     parser.add_argument("--skip-solve", action="store_true",
                         help="Only latency and throughput.")
@@ -323,10 +325,6 @@ def run_bench_cli(args: argparse.Namespace) -> int:
     from paracoord.launch import LaunchError
     from protocol.bus.base import BusError
 
-    if args.requests < 1 or args.window < 1 or args.lambda_size < 1 or args.segments < 0:
-        print("paracoord bench bus: error: --requests, --window and --lambda-size must be "
-              "positive", file=sys.stderr)
-        return 2
     try:
         out = run_bench(args.requests, args.window, args.lambda_size, args.segments,
                         args.subsystems, args.size, args.coupling, args.seed, args.agents,

@@ -50,7 +50,7 @@ from coordinator.parametric import ParametricSettings, solve_parametric
 from coordinator.result import SolveResult
 from coordinator.transport import AgentTransport, InProcessTransport, ProcessPoolTransport
 from paracoord.bench.random_qp import machine_description
-from paracoord.cli_args import int_list, positive_int
+from paracoord.cli_args import int_list, positive_float, positive_int
 from plants.water import (
     MpcLayout,
     MpcWeights,
@@ -806,11 +806,11 @@ def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
     b.add_argument("--steps", type=positive_int, default=3, help="closed-loop MPC steps")
     b.add_argument("--agents", type=positive_int, default=None,
                    help="groups of tanks (default: dwn3 2, medium 4, barcelona 8 per copy)")
-    b.add_argument("--workers", type=int, default=2,
+    b.add_argument("--workers", type=positive_int, default=2,
                    help="worker processes of the parallel runs (1: skip them)")
     b.add_argument("--methods", default=",".join(METHODS))
     b.add_argument("--seed", type=int, default=0)
-    b.add_argument("--tol", type=float, default=1e-6, help="ADMM tolerance")
+    b.add_argument("--tol", type=positive_float, default=1e-6, help="ADMM tolerance")
     b.add_argument("--max-iterations", type=positive_int, default=2000,
                    help="round limit of parametric and L-BFGS")
     b.add_argument("--admm-max-iterations", type=positive_int, default=500)

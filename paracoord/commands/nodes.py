@@ -8,7 +8,7 @@ import os
 import sys
 from typing import Any
 
-from paracoord.cli_args import EXIT_FAILED, EXIT_OK, EXIT_USAGE
+from paracoord.cli_args import EXIT_FAILED, EXIT_OK, EXIT_USAGE, positive_float
 from protocol import keys
 
 __all__ = ["register"]
@@ -161,7 +161,7 @@ def register(subparsers: Any) -> None:
     p = sub.add_parser("list", help="Live roles of a deployment by kind, with heartbeats.")
     p.add_argument("--deployment", "-d",
                    default=os.environ.get("PARACOORD_DEPLOYMENT", "default"))
-    p.add_argument("--wait", type=float, default=1.5, metavar="SECONDS",
+    p.add_argument("--wait", type=positive_float, default=1.5, metavar="SECONDS",
                    help="How long to listen for heartbeats (default 1.5 s).")
     p.add_argument("--json", action="store_true")
     add_zenoh_arguments(p)
@@ -171,7 +171,7 @@ def register(subparsers: Any) -> None:
                        "processes over Zenoh with --bus.")
     p.add_argument("--bus", action="store_true",
                    help="One process per node over Zenoh in wall time (default: lock-step).")
-    p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
+    p.add_argument("--duration", type=positive_float, default=None, metavar="SECONDS",
                    help="Simulated (default 30) or wall (default 8) seconds.")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--kill", type=_kill_spec, default=None, metavar="NAME@SECONDS",

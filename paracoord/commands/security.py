@@ -33,6 +33,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from paracoord.cli_args import port_number, positive_float, positive_int
 from protocol.bus.security import Bundle, SecurityError, build_bundle, parse_roles
 
 __all__ = ["main", "register", "write_bundle"]
@@ -152,7 +153,7 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     how.add_argument("--mtls", action="store_true",
                      help="Mutual TLS: every role also presents its own certificate (its "
                      "common name is part of the ACL subject).")
-    p.add_argument("--port", type=int, default=None,
+    p.add_argument("--port", type=port_number, default=None,
                    help="Router port (default 7448 with TLS, 7447 without).")
     p.add_argument("--connect", action="append", default=None, metavar="HOST[:PORT]",
                    help="Where clients reach the router (default 127.0.0.1).")
@@ -164,7 +165,8 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--path-prefix", default=None, metavar="PATH",
                    help="Where DIR is seen by the processes, e.g. /etc/paracoord/security in "
                    "containers (default: DIR's absolute path).")
-    p.add_argument("--days", type=int, default=365, help="Certificate validity (default 365).")
+    p.add_argument("--days", type=positive_int, default=365,
+                   help="Certificate validity (default 365).")
     p.add_argument("--force", action="store_true", help="Replace an existing bundle in DIR.")
     p.add_argument("--json", action="store_true", help="Print the manifest as JSON.")
     p.set_defaults(func=_init)
@@ -174,7 +176,7 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
                        "'ok' or the reason the router refused it (TLS alert, untrusted "
                        "certificate, user/password).")
     p.add_argument("--config", "-c", required=True, metavar="FILE", help="Zenoh config file.")
-    p.add_argument("--timeout", type=float, default=20.0, metavar="SECONDS",
+    p.add_argument("--timeout", type=positive_float, default=20.0, metavar="SECONDS",
                    help="Deadline (default 20 s).")
     p.add_argument("--json", action="store_true", help="Print JSON.")
     p.set_defaults(func=_check)

@@ -15,6 +15,7 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
+from paracoord.cli_args import positive_float, positive_int
 from protocol import keys
 
 __all__ = ["guard", "register"]
@@ -220,10 +221,11 @@ def register(subparsers: Any) -> None:
                    help="Deployment name (default $PARACOORD_DEPLOYMENT or 'default').")
     p.add_argument("--coordinator", default=keys.DEFAULT_COORDINATOR,
                    help=f"Name of the coordinator (default {keys.DEFAULT_COORDINATOR!r}).")
-    p.add_argument("--agents", type=int, default=None, help="Wait for this many agent ids.")
-    p.add_argument("--discover-timeout", type=float, default=30.0, metavar="SECONDS",
+    p.add_argument("--agents", type=positive_int, default=None,
+                   help="Wait for this many agent ids.")
+    p.add_argument("--discover-timeout", type=positive_float, default=30.0, metavar="SECONDS",
                    help="How long the coordinator waits for agents (default 30 s).")
-    p.add_argument("--timeout", type=float, default=600.0, metavar="SECONDS",
+    p.add_argument("--timeout", type=positive_float, default=600.0, metavar="SECONDS",
                    help="Deadline of the request (default 600 s).")
     p.add_argument("--json", action="store_true", help="Print JSON.")
     add_zenoh_arguments(p)

@@ -7,7 +7,14 @@ import json
 from typing import Any
 
 from coordinator.api import CENTRALIZED_SOLVERS, METHODS, solve
-from paracoord.cli_args import EXIT_FAILED, EXIT_OK, EXIT_USAGE, positive_int, report_error
+from paracoord.cli_args import (
+    EXIT_FAILED,
+    EXIT_OK,
+    EXIT_USAGE,
+    positive_float,
+    positive_int,
+    report_error,
+)
 from protocol.validation import ProblemError
 
 __all__ = ["register"]
@@ -52,7 +59,7 @@ def register(subparsers: Any) -> None:
                    help="centralized solver (method centralized)")
     p.add_argument("--workers", type=positive_int, default=1,
                    help="agent processes (1: agents in this process)")
-    p.add_argument("--tol", type=float, default=1e-6,
+    p.add_argument("--tol", type=positive_float, default=1e-6,
                    help="scaled coupling tolerance of lbfgs/admm")
     p.add_argument("--max-iterations", type=positive_int, default=None)
     p.add_argument("--json", action="store_true", help="print one JSON object")
