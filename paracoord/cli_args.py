@@ -14,37 +14,29 @@ EXIT_FAILED = 1
 EXIT_USAGE = 2
 
 
-def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1."""
+def _int_within(text: str, low: int, high: float, what: str) -> int:
     try:
         value = int(text)
     except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}") from err
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text}") from err
+    if not low <= value <= high:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text}")
     return value
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    return _int_within(text, 1, math.inf, "a positive integer")
 
 
 def nonnegative_int(text: str) -> int:
     """argparse type: an integer >= 0."""
-    try:
-        value = int(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text}") from err
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text}")
-    return value
+    return _int_within(text, 0, math.inf, "an integer >= 0")
 
 
 def port_number(text: str) -> int:
     """argparse type: a TCP port, 1 to 65535."""
-    try:
-        value = int(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected a port number, got {text}") from err
-    if not 1 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"expected a port number (1-65535), got {text}")
-    return value
+    return _int_within(text, 1, 65535, "a port number (1-65535)")
 
 
 def _finite_float(text: str, what: str) -> float:
