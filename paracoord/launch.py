@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from coordinator.result import SolveResult
-from paracoord.cli_args import nonnegative_int, port_number, positive_float, positive_int
+from paracoord.cli_args import port_number, positive_float, positive_int
 from protocol.problem import CoupledProblem
 
 __all__ = [
@@ -95,11 +95,11 @@ def register_family(family: Family) -> None:
 
 
 def _random_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--subsystems", "-s", type=positive_int, default=4,
+    parser.add_argument("--subsystems", "-s", type=int, default=4,
                         help="Subproblems (default 4).")
-    parser.add_argument("--size", type=positive_int, default=10, help="Variables per subproblem "
+    parser.add_argument("--size", type=int, default=10, help="Variables per subproblem "
                         "(default 10).")
-    parser.add_argument("--coupling", type=nonnegative_int, default=None,
+    parser.add_argument("--coupling", type=int, default=None,
                         help="Coupling rows (default: 2 per subproblem).")
     parser.add_argument("--seed", type=int, default=0, help="Seed (default 0).")
     parser.add_argument("--kind", default="generic", help="Generator kind (default generic).")
@@ -133,7 +133,7 @@ def _water_arguments(parser: argparse.ArgumentParser) -> None:
                         ".inp; overrides --network.")
     parser.add_argument("--scale", type=positive_int, default=1,
                         help="Copies of the Barcelona-size network (default 1).")
-    parser.add_argument("--horizon", type=positive_int, default=24, help="MPC horizon in hours "
+    parser.add_argument("--horizon", type=int, default=24, help="MPC horizon in hours "
                         "(default 24).")
     parser.add_argument("--groups", type=positive_int, default=None,
                         help="Local MPC agents (tank groups; default: one per agent process).")
@@ -549,7 +549,7 @@ def result_table(outcome: LaunchOutcome, problem: CoupledProblem) -> str:
 
 def add_launch_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags shared by every ``paracoord launch FAMILY``."""
-    parser.add_argument("--agents", "-a", type=positive_int, default=2,
+    parser.add_argument("--agents", "-a", type=int, default=2,
                         help="Agent processes (default 2).")
     parser.add_argument("--ids-per-agent", type=positive_int, default=None,
                         help="Agent ids per process (default: one subproblem per id).")

@@ -134,28 +134,30 @@ def test_help_lists_every_command(prefix):
 
 #: Numeric flags whose bad values must stop the command before it starts anything: each
 #: was accepted before (``launch --port 99999`` hung until its deadline, ``bench bus
-#: --agents 0`` ran, ``solve --tol nan`` ran ADMM to its round limit).
+#: --agents 0`` ran, ``solve --tol nan`` ran ADMM to its round limit, ``launch water
+#: --groups 0`` took the default). The flags that their commands check with a message
+#: of their own (``launch --agents``, ``uav simulate --duration``, ...) are tested there.
 BAD_NUMBERS = [
     (["solve", "p.json", "--tol", "nan"], "--tol"),
     (["solve", "p.json", "--tol", "-1"], "--tol"),
     (["bench", "bus", "--agents", "0"], "--agents"),
     (["bench", "bus", "--segments", "-1"], "--segments"),
+    (["bench", "bus", "--subsystems", "0"], "--subsystems"),
     (["bench", "bus", "--max-seconds", "inf"], "--max-seconds"),
     (["bench", "water", "--workers", "0"], "--workers"),
+    (["bench", "water", "--tol", "0"], "--tol"),
     (["bench", "random", "--tol", "0"], "--tol"),
-    (["bench", "uav", "--duration", "0"], "--duration"),
-    (["launch", "random", "--subsystems", "0"], "--subsystems"),
-    (["launch", "random", "--coupling", "-1"], "--coupling"),
     (["launch", "random", "--port", "99999"], "--port"),
-    (["launch", "water", "--horizon", "0"], "--horizon"),
+    (["launch", "random", "--ids-per-agent", "0"], "--ids-per-agent"),
     (["launch", "random", "--timeout", "-5"], "--timeout"),
+    (["launch", "random", "--request-timeout", "0"], "--request-timeout"),
+    (["launch", "water", "--groups", "0"], "--groups"),
+    (["launch", "water", "--scale", "0"], "--scale"),
     (["submit", "--status", "--discover-timeout", "0"], "--discover-timeout"),
     (["submit", "--status", "--agents", "0"], "--agents"),
-    (["nodes", "demo", "--duration", "-1"], "--duration"),
-    (["hier", "simulate", "--controller", "himpc", "--speed", "0"], "--speed"),
-    (["uav", "simulate", "--speed", "-2"], "--speed"),
-    (["security", "init", "d", "-d", "x", "--days", "0"], "--days"),
-    (["chaos", "--budget", "0"], "--budget"),
+    (["nodes", "list", "--wait", "-1"], "--wait"),
+    (["security", "init", "d", "-d", "x", "--port", "0"], "--port"),
+    (["security", "check", "-c", "z.json5", "--timeout", "0"], "--timeout"),
 ]
 
 

@@ -23,8 +23,6 @@ from typing import Any
 
 import numpy as np
 
-from paracoord.cli_args import positive_float
-
 __all__ = ["lever_table", "register_bench"]
 
 
@@ -133,7 +131,7 @@ def register_bench(bench_subparsers: Any) -> None:
     """Add ``uav`` under ``paracoord bench``."""
     b = bench_subparsers.add_parser("uav", help="UAV formation: per-layer step times, levers, "
                                     "speed vs real time")
-    b.add_argument("--duration", type=positive_float, default=300.0,
+    b.add_argument("--duration", type=float, default=300.0,
                    help="simulated seconds per run")
     b.add_argument("--planners", default="decentralized,centralized,potential")
     b.add_argument("--no-levers", action="store_true", help="skip the lever table")

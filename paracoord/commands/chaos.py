@@ -20,7 +20,7 @@ import json
 import sys
 from pathlib import Path
 
-from paracoord.cli_args import EXIT_FAILED, EXIT_USAGE, positive_float, report_error
+from paracoord.cli_args import EXIT_FAILED, EXIT_USAGE, report_error
 
 __all__ = ["register"]
 
@@ -75,7 +75,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--cases", default=None, metavar="A,B",
                    help="Run only these cases (names from --list).")
     p.add_argument("--list", action="store_true", help="List the cases and exit.")
-    p.add_argument("--budget", type=positive_float, default=840.0, metavar="SECONDS",
+    p.add_argument("--budget", type=float, default=840.0, metavar="SECONDS",
                    help="Time budget: cases that would start later are skipped (default "
                    "840 s).")
     p.add_argument("--keep-logs", default=None, metavar="DIR",

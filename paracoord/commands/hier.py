@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from paracoord.cli_args import EXIT_OK, guarded, positive_float, positive_int, print_usage
+from paracoord.cli_args import EXIT_OK, guarded, print_usage
 
 __all__ = ["main", "register"]
 
@@ -530,17 +530,17 @@ def register(subparsers: Any) -> None:
                    help="himpc, himpc-dc, hiqp, hinone, dhimpc, or several separated by commas")
     s.add_argument("--scenario", choices=("section2", "section3"),
                    help="default: section3 if dhimpc is among the controllers, else section2")
-    s.add_argument("--N", type=positive_int, help="upper period in lower steps (default 49; 42 in "
+    s.add_argument("--N", type=int, help="upper period in lower steps (default 49; 42 in "
                    "section 3)")
     s.add_argument("--Ni", help="DHiMPC periods N1,N2,N3 (default 51,32,25)")
     s.add_argument("--out", metavar="FILE", help="trajectories to FILE (.npz or .json)")
-    s.add_argument("--t-end", type=positive_float,
+    s.add_argument("--t-end", type=float,
                    help="simulated time to run (default the scenario's)")
     s.add_argument("--bus", action="store_true",
                    help="run the nodes as processes over Zenoh in wall time (a router, the "
                         "plant process and one process per upper layer) and compare with the "
                         "lock-step run")
-    s.add_argument("--speed", type=positive_float, default=5.0,
+    s.add_argument("--speed", type=float, default=5.0,
                    help="--bus: simulated seconds per wall second (default 5)")
     s.add_argument("--kill", metavar="NAME@SECONDS",
                    help="--bus: SIGKILL upper node NAME at that scenario time")

@@ -171,7 +171,7 @@ def register(subparsers: Any) -> None:
                        "processes over Zenoh with --bus.")
     p.add_argument("--bus", action="store_true",
                    help="One process per node over Zenoh in wall time (default: lock-step).")
-    p.add_argument("--duration", type=positive_float, default=None, metavar="SECONDS",
+    p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
                    help="Simulated (default 30) or wall (default 8) seconds.")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--kill", type=_kill_spec, default=None, metavar="NAME@SECONDS",

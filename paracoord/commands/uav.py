@@ -21,7 +21,6 @@ import numpy as np
 from paracoord.cli_args import (
     EXIT_OK,
     guarded,
-    positive_float,
     print_usage,
 )
 
@@ -176,11 +175,11 @@ def register(subparsers: Any) -> None:
                    "scenario JSON file (default formation)")
     s.add_argument("--planner", default="decentralized",
                    help="decentralized, centralized or potential (default decentralized)")
-    s.add_argument("--duration", type=positive_float,
+    s.add_argument("--duration", type=float,
                    help="simulated seconds (default the scenario's)")
     s.add_argument("--bus", action="store_true",
                    help="processes over Zenoh in wall time (router, plant, planners)")
-    s.add_argument("--speed", type=positive_float, default=4.0,
+    s.add_argument("--speed", type=float, default=4.0,
                    help="with --bus: simulated seconds per wall second (default 4)")
     s.add_argument("--kill", metavar="NODE@SECONDS",
                    help="with --bus: SIGKILL a planner process at this simulated time")
