@@ -57,14 +57,6 @@ def positive_float(text: str) -> float:
     return value
 
 
-def nonnegative_float(text: str) -> float:
-    """argparse type: a finite number >= 0."""
-    value = _finite_float(text, "a number >= 0")
-    if value < 0.0:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text}")
-    return value
-
-
 def int_list(text: str) -> list[int]:
     """argparse type: positive integers separated by commas (``10,50,200``)."""
     try:

@@ -95,8 +95,7 @@ def register_family(family: Family) -> None:
 
 
 def _random_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--subsystems", "-s", type=int, default=4,
-                        help="Subproblems (default 4).")
+    parser.add_argument("--subsystems", "-s", type=int, default=4, help="Subproblems (default 4).")
     parser.add_argument("--size", type=int, default=10, help="Variables per subproblem "
                         "(default 10).")
     parser.add_argument("--coupling", type=int, default=None,

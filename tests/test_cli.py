@@ -175,21 +175,20 @@ def test_bad_numbers_are_refused_by_the_parser(argv, flag, capsys):
 
 @pytest.mark.parametrize("text", ["0.5", "3", "1e-9"])
 def test_positive_numbers_are_accepted(text):
-    from paracoord.cli_args import nonnegative_float, positive_float
+    from paracoord.cli_args import positive_float
 
     assert positive_float(text) == float(text)
-    assert nonnegative_float(text) == float(text)
 
 
 def test_number_types_draw_their_lines():
     import argparse as ap
 
-    from paracoord.cli_args import nonnegative_float, nonnegative_int, port_number
+    from paracoord.cli_args import nonnegative_int, port_number, positive_float
 
-    assert nonnegative_int("0") == 0 and nonnegative_float("0") == 0.0
+    assert nonnegative_int("0") == 0
     assert port_number("1") == 1 and port_number("65535") == 65535
     for fn, text in [(nonnegative_int, "-1"), (nonnegative_int, "1.5"), (port_number, "0"),
-                     (port_number, "65536"), (nonnegative_float, "-0.1"),
-                     (nonnegative_float, "nan")]:
+                     (port_number, "65536"), (positive_float, "0"),
+                     (positive_float, "nan"), (positive_float, "-inf")]:
         with pytest.raises(ap.ArgumentTypeError):
             fn(text)

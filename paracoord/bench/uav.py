@@ -131,8 +131,7 @@ def register_bench(bench_subparsers: Any) -> None:
     """Add ``uav`` under ``paracoord bench``."""
     b = bench_subparsers.add_parser("uav", help="UAV formation: per-layer step times, levers, "
                                     "speed vs real time")
-    b.add_argument("--duration", type=float, default=300.0,
-                   help="simulated seconds per run")
+    b.add_argument("--duration", type=float, default=300.0, help="simulated seconds per run")
     b.add_argument("--planners", default="decentralized,centralized,potential")
     b.add_argument("--no-levers", action="store_true", help="skip the lever table")
     b.add_argument("--json", action="store_true")

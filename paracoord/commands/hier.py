@@ -534,8 +534,7 @@ def register(subparsers: Any) -> None:
                    "section 3)")
     s.add_argument("--Ni", help="DHiMPC periods N1,N2,N3 (default 51,32,25)")
     s.add_argument("--out", metavar="FILE", help="trajectories to FILE (.npz or .json)")
-    s.add_argument("--t-end", type=float,
-                   help="simulated time to run (default the scenario's)")
+    s.add_argument("--t-end", type=float, help="simulated time to run (default the scenario's)")
     s.add_argument("--bus", action="store_true",
                    help="run the nodes as processes over Zenoh in wall time (a router, the "
                         "plant process and one process per upper layer) and compare with the "

@@ -165,8 +165,7 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--path-prefix", default=None, metavar="PATH",
                    help="Where DIR is seen by the processes, e.g. /etc/paracoord/security in "
                    "containers (default: DIR's absolute path).")
-    p.add_argument("--days", type=int, default=365,
-                   help="Certificate validity (default 365).")
+    p.add_argument("--days", type=int, default=365, help="Certificate validity (default 365).")
     p.add_argument("--force", action="store_true", help="Replace an existing bundle in DIR.")
     p.add_argument("--json", action="store_true", help="Print the manifest as JSON.")
     p.set_defaults(func=_init)

@@ -175,8 +175,7 @@ def register(subparsers: Any) -> None:
                    "scenario JSON file (default formation)")
     s.add_argument("--planner", default="decentralized",
                    help="decentralized, centralized or potential (default decentralized)")
-    s.add_argument("--duration", type=float,
-                   help="simulated seconds (default the scenario's)")
+    s.add_argument("--duration", type=float, help="simulated seconds (default the scenario's)")
     s.add_argument("--bus", action="store_true",
                    help="processes over Zenoh in wall time (router, plant, planners)")
     s.add_argument("--speed", type=float, default=4.0,
