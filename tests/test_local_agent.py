@@ -506,3 +506,37 @@ def test_interior_point_that_runs_out_of_iterations_retries_with_cost_scaling(mo
     value, grad, _x = _local_dual(agent.subproblem, agent.rows, lam)
     assert abs(piece.value - value) <= 1e-8 * (1.0 + abs(value))
     assert np.allclose(piece.gradient, grad, rtol=1e-7, atol=1e-8)
+
+
+def test_phase_times_are_disjoint(monkeypatch):
+    """The CPU phases add up without overlap: a move's homotopy time leaves out the
+    interior-point proposal inside it, and a rewind counts apart from the ray after it."""
+    import agents.qp.path_solver as path_solver
+
+    clock = [0.0]
+    monkeypatch.setattr(path_solver.time, "process_time", lambda: clock[0])
+
+    def costing(method, seconds):
+        def run(self, *args, **kwargs):
+            clock[0] += seconds
+            return method(self, *args, **kwargs)
+        return run
+
+    solver_cls = path_solver.PathSolver
+    monkeypatch.setattr(solver_cls, "_ipm_solve", costing(solver_cls._ipm_solve, 10.0))
+    monkeypatch.setattr(solver_cls, "_from", costing(solver_cls._from, 3.0))
+    monkeypatch.setattr(solver_cls, "_rewind", costing(solver_cls._rewind, 7.0))
+    problem = random_problem(2, 20, 5, seed=3)
+    agent = LocalAgent(problem.subproblems[0])
+    rng = np.random.default_rng(0)
+    agent.piece(rng.normal(size=agent.rows.size))  # cold: one proposal, then its homotopy
+    stats = agent.stats
+    assert stats["interior_point"] >= 1
+    assert stats["interior_point_s"] == pytest.approx(10.0 * stats["interior_point"])
+    assert stats["homotopy_s"] == pytest.approx(3.0 * stats["interior_point"])
+    assert stats["rewinds"] == 0 and stats["rewind_s"] == 0.0
+    agent.trace(rng.normal(size=agent.rows.size), 1.0)
+    agent.trace(rng.normal(size=agent.rows.size), 1.0, commit=0.5)
+    stats = agent.stats
+    assert stats["rewinds"] == 1
+    assert stats["rewind_s"] == pytest.approx(7.0)

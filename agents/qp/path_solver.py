@@ -48,7 +48,12 @@ __all__ = ["PathSolver", "PathStats"]
 
 @dataclass
 class PathStats:
-    """What the solver did (counts and CPU seconds per phase)."""
+    """What the solver did (counts and CPU seconds per phase).
+
+    ``homotopy_s`` is the active-set homotopies of the moves and rays without the
+    interior-point proposals (``interior_point_s``); ``rewind_s`` puts the state back
+    on a ray at the point the coordinator chose (``rewinds`` of them).
+    """
 
     requests: int = 0
     served: int = 0
@@ -59,6 +64,8 @@ class PathStats:
     interior_point_s: float = 0.0
     hessian_s: float = 0.0
     hessians: int = 0
+    rewind_s: float = 0.0
+    rewinds: int = 0
     failures: list[str] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, float | int]:
@@ -66,7 +73,7 @@ class PathStats:
                 "interior_point": self.interior_point,
                 "over_budget": self.over_budget, "homotopy_s": self.homotopy_s,
                 "interior_point_s": self.interior_point_s, "hessian_s": self.hessian_s,
-                "hessians": self.hessians}
+                "hessians": self.hessians, "rewind_s": self.rewind_s, "rewinds": self.rewinds}
 
 
 class PathSolver:
@@ -147,10 +154,12 @@ class PathSolver:
         """
         self.stats.requests += 1
         t0 = time.process_time()
+        proposals_s = self.stats.interior_point_s
         try:
             changes = self._move(g)
         finally:
-            self.stats.homotopy_s += time.process_time() - t0
+            self.stats.homotopy_s += time.process_time() - t0 - (self.stats.interior_point_s
+                                                                 - proposals_s)
         if changes == 0:
             self.stats.served += 1
         self.stats.changes += changes
@@ -306,6 +315,14 @@ class PathSolver:
         The active set is moved back by undoing the changes after the segment on the
         current factorization (borders), or refactorized when there are many.
         """
+        t0 = time.process_time()
+        try:
+            self._rewind(segment, g)
+        finally:
+            self.stats.rewind_s += time.process_time() - t0
+            self.stats.rewinds += 1
+
+    def _rewind(self, segment: PathSegment, g: np.ndarray) -> None:
         kkt = self.state.kkt if self.state is not None else None
         if kkt is not None and not (np.array_equal(kkt.active, segment.active)
                                     and np.array_equal(kkt.upper, segment.upper)):

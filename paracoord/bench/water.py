@@ -382,7 +382,8 @@ _PARAMETRIC_COUNTS = ("newton_steps", "extension_rounds", "agent_answers", "serv
 #: Agents' CPU phases and counts of interior-point proposals (all of them, and those made
 #: because a shifted plan's set was farther than its budget), summed over the agents
 #: (``LocalAgent.stats``), per step.
-_AGENT_STATS = ("homotopy_s", "interior_point_s", "hessian_s", "interior_point", "over_budget")
+_AGENT_STATS = ("homotopy_s", "interior_point_s", "hessian_s", "rewind_s", "interior_point",
+                "over_budget")
 
 
 class _StepRunner:
@@ -644,8 +645,9 @@ def run_water_bench(cfg: WaterBenchConfig) -> tuple[dict[str, Any], dict[str, An
                 "agents kept across steps: every step an in-place update of their vectors "
                 "(update time included in time_s), then the solve"),
             "agent_per_step": (
-                "per MPC step, summed over the agents: CPU seconds of the homotopies, the "
-                "interior-point proposals and the dual Hessians; interior_point: proposals "
+                "per MPC step, summed over the agents: CPU seconds of the homotopies "
+                "(moves and rays, without the proposals), the interior-point proposals, the "
+                "dual Hessians and the rewinds to the chosen points; interior_point: proposals "
                 "made, over_budget: those made because the shifted plan's active set was more "
                 "than AgentSettings.shifted_start_kinks kinks from the optimum (default 0: "
                 "not optimal as it stood)"),
