@@ -540,3 +540,37 @@ def test_phase_times_are_disjoint(monkeypatch):
     stats = agent.stats
     assert stats["rewinds"] == 1
     assert stats["rewind_s"] == pytest.approx(7.0)
+
+
+@pytest.mark.parametrize("kind", DEGENERATE)
+def test_a_commit_on_the_last_segment_moves_along_it(kind):
+    """A point chosen on a ray's last segment is reached along that segment (no solve):
+    the agent's point, piece and next ray there are exact (independent solver)."""
+    rng = np.random.default_rng(21)
+    checked = 0
+    for probe, agent in zip(_agents(kind, 6, size=20), _agents(kind, 6, size=20), strict=True):
+        lam = rng.normal(size=agent.rows.size)
+        d = rng.normal(scale=4.0, size=lam.size)
+        probe.piece(lam)
+        kinks = probe.trace(d, 1.0).t
+        if kinks.size < 2:
+            continue
+        # A ray that ends inside its second segment: its last segment has a length.
+        t_end = 0.5 * (kinks[1] + (kinks[2] if kinks.size > 2 else 1.0))
+        agent.piece(lam)
+        trace = agent.trace(d, t_end)
+        assert trace.t_reached == t_end and trace.t[-1] < t_end
+        t_star = trace.t[-1] + 0.4 * (t_end - trace.t[-1])
+        mid = lam + t_star * d
+        report = agent.primal(mid, commit=t_star)
+        _v, _g, x_ref = _local_dual(agent.subproblem, agent.rows, mid)
+        np.testing.assert_allclose(report.x, x_ref, atol=1e-6 * (1 + np.abs(x_ref).max()))
+        _assert_exact(agent.piece(mid), agent.subproblem, agent.rows, mid)
+        e = rng.normal(scale=2.0, size=lam.size)
+        ray = agent.trace(e, 1.0)
+        _value, ref_grad, _x = _local_dual(agent.subproblem, agent.rows, mid + e)
+        h = 1.0 - ray.t[-1]
+        grad = ray.coupling[-1] + h * ray.rate[-1]
+        np.testing.assert_allclose(grad, ref_grad, atol=1e-6 * (1 + np.abs(ref_grad).max()))
+        checked += 1
+    assert checked > 0

@@ -180,7 +180,8 @@ class LocalAgent:
         while j > 0 and segs[j].t0 > t:
             j -= 1
         lam = pending.lam + t * pending.d
-        self._solver.rewind(segs[j], self._g(lam))
+        back = t - pending.t_reached if j == len(segs) - 1 else None
+        self._solver.rewind(segs[j], self._g(lam), back)
         self._lam = lam
 
     def _move(self, lam: np.ndarray) -> int:

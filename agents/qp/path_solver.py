@@ -309,15 +309,24 @@ class PathSolver:
         self.g = self.g + t * dg
         return segments, t
 
-    def rewind(self, segment: PathSegment, g: np.ndarray) -> None:
+    def rewind(self, segment: PathSegment, g: np.ndarray, back: float | None = None) -> None:
         """Put the state on ``segment`` (of the last ray) at linear cost ``g``.
 
         The active set is moved back by undoing the changes after the segment on the
-        current factorization (borders), or refactorized when there are many.
+        current factorization (borders), or refactorized when there are many. With
+        ``back`` (``t`` of the chosen point less the ray's end, on its last segment) the
+        point moves along that segment, without a solve.
         """
         t0 = time.process_time()
         try:
-            self._rewind(segment, g)
+            state = self.state
+            if back is not None and state is not None and state.rate is not None:
+                dx, dmu = state.rate
+                self.state = ActiveSetState(state.kkt, state.x + back * dx,
+                                            state.mu + back * dmu, state.rate)
+                self.g = np.array(g, dtype=float)
+            else:
+                self._rewind(segment, g)
         finally:
             self.stats.rewind_s += time.process_time() - t0
             self.stats.rewinds += 1
