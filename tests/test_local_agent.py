@@ -574,3 +574,94 @@ def test_a_commit_on_the_last_segment_moves_along_it(kind):
         np.testing.assert_allclose(grad, ref_grad, atol=1e-6 * (1 + np.abs(ref_grad).max()))
         checked += 1
     assert checked > 0
+
+
+def test_a_commit_after_a_point_request_is_still_exact():
+    """A point request between a ray and its commit moves the agent elsewhere: the commit
+    then cannot move along the ray's last segment and must still land exactly (the case
+    the fuzzer found)."""
+    rng = np.random.default_rng(5)
+    checked = 0
+    for agent in _agents("generic", 7, size=20):
+        lam = rng.normal(size=agent.rows.size)
+        d = rng.normal(scale=4.0, size=lam.size)
+        agent.piece(lam)
+        trace = agent.trace(d, 1.0)
+        agent.point(lam + rng.normal(scale=3.0, size=lam.size))
+        t_star = trace.t[-1] + 0.5 * (trace.t_reached - trace.t[-1])
+        mid = lam + t_star * d
+        _assert_exact(agent.piece(mid, commit=t_star), agent.subproblem, agent.rows, mid)
+        checked += 1
+    assert checked > 0
+
+
+def test_a_commit_after_a_failed_extension_is_still_exact(monkeypatch):
+    """An extension that fails after a change has changed the factorization of the ray's
+    end in place: a commit on the ray's last segment must still land exactly."""
+    import agents.qp.path_solver as path_solver
+    from agents.qp.homotopy import HomotopyError
+
+    rng = np.random.default_rng(8)
+    checked = 0
+    for probe, agent in zip(_agents("generic", 9, size=20), _agents("generic", 9, size=20),
+                            strict=True):
+        lam = rng.normal(size=agent.rows.size)
+        d = rng.normal(scale=4.0, size=lam.size)
+        probe.piece(lam)
+        kinks = probe.trace(d, 1.0).t
+        if kinks.size < 3:
+            continue
+        t_end = 0.5 * (kinks[1] + kinks[2])
+        agent.piece(lam)
+        trace = agent.trace(d, t_end)
+        real = path_solver.follow
+
+        def failing(*args, real=real, **kwargs):
+            real(*args, **{**kwargs, "max_changes": 1})
+            raise HomotopyError("injected after one change")
+
+        monkeypatch.setattr(path_solver, "follow", failing)
+        with pytest.raises(AgentError, match="injected"):
+            agent.trace(d, 1.0, extend=True)
+        monkeypatch.setattr(path_solver, "follow", real)
+        t_star = trace.t[-1] + 0.5 * (t_end - trace.t[-1])
+        mid = lam + t_star * d
+        _assert_exact(agent.piece(mid, commit=t_star), agent.subproblem, agent.rows, mid)
+        # The next ray from there follows the right active set (independent solver at
+        # its end).
+        e = rng.normal(scale=2.0, size=lam.size)
+        ray = agent.trace(e, 1.0)
+        _value, ref_grad, _x = _local_dual(agent.subproblem, agent.rows, mid + e)
+        grad = ray.coupling[-1] + (1.0 - ray.t[-1]) * ray.rate[-1]
+        np.testing.assert_allclose(grad, ref_grad, atol=1e-6 * (1 + np.abs(ref_grad).max()))
+        checked += 1
+    assert checked > 0
+
+
+def test_the_next_piece_after_a_failed_ray_is_exact(monkeypatch):
+    """A ray that fails after a change leaves the factorization changed in place: the
+    agent's next answer (no commit) must still be exact, and so must the ray after it."""
+    import agents.qp.path_solver as path_solver
+    from agents.qp.homotopy import HomotopyError
+
+    rng = np.random.default_rng(12)
+    for agent in _agents("generic", 10, size=20):
+        lam = rng.normal(size=agent.rows.size)
+        agent.piece(lam)
+        real = path_solver.follow
+
+        def failing(*args, real=real, **kwargs):
+            real(*args, **{**kwargs, "max_changes": 1})
+            raise HomotopyError("injected after one change")
+
+        monkeypatch.setattr(path_solver, "follow", failing)
+        with pytest.raises(AgentError, match="injected"):
+            agent.trace(rng.normal(scale=4.0, size=lam.size), 1.0)
+        monkeypatch.setattr(path_solver, "follow", real)
+        other = lam + rng.normal(scale=2.0, size=lam.size)
+        _assert_exact(agent.piece(other), agent.subproblem, agent.rows, other)
+        e = rng.normal(scale=2.0, size=lam.size)
+        ray = agent.trace(e, 1.0)
+        _value, ref_grad, _x = _local_dual(agent.subproblem, agent.rows, other + e)
+        grad = ray.coupling[-1] + (1.0 - ray.t[-1]) * ray.rate[-1]
+        np.testing.assert_allclose(grad, ref_grad, atol=1e-6 * (1 + np.abs(ref_grad).max()))

@@ -104,6 +104,8 @@ class PathSolver:
         self.ipm_tol = ipm_tol
         self.max_borders = max_borders
         self.state: ActiveSetState | None = None
+        #: The state the last ray left (a rewind may move along its last segment).
+        self._ray_end: ActiveSetState | None = None
         self.g: np.ndarray | None = None
         self.bl = qp.bl.copy()
         self.bu = qp.bu.copy()
@@ -121,6 +123,7 @@ class PathSolver:
         self.bl = np.asarray(bl, dtype=float).copy()
         self.bu = np.asarray(bu, dtype=float).copy()
         self.g = None  # the state is no longer known optimal
+        self._ray_end = None
 
     def suggest(self, active: np.ndarray, upper: np.ndarray,
                 *alternatives: tuple[np.ndarray, np.ndarray], budget: int | None = None
@@ -290,13 +293,18 @@ class PathSolver:
         zero = np.zeros(self.qp.n_rows)
         t0 = time.process_time()
         self.stats.requests += 1
+        start = self.state
+        # The homotopy changes the factorization in place: a failed one must not leave
+        # the start's point on another active set.
+        active0, upper0 = start.kkt.active.copy(), start.kkt.upper.copy()
         try:
-            state, segments, t, _changes = follow(self.state, self.g, dg, self.bl, zero,
+            state, segments, t, _changes = follow(start, self.g, dg, self.bl, zero,
                                                   self.bu, zero, t_end, record=True,
                                                   max_changes=max_changes,
                                                   stop_slope=stop_slope)
         except (HomotopyError, SingularActiveSetError) as err:
             self.stats.failures.append(f"trace: {err}")
+            self._restore(start, active0, upper0)
             raise AgentError(self.name, "solver", f"homotopy along the ray failed: {err}") \
                 from None
         finally:
@@ -306,8 +314,22 @@ class PathSolver:
         if changes == 0:
             self.stats.served += 1
         self.state = state
+        self._ray_end = state
         self.g = self.g + t * dg
         return segments, t
+
+    def _restore(self, start: ActiveSetState, active: np.ndarray, upper: np.ndarray) -> None:
+        """Put the state back at ``start``'s point on its active set ``(active, upper)``."""
+        kkt = start.kkt
+        if np.array_equal(kkt.active, active) and np.array_equal(kkt.upper, upper):
+            return
+        try:
+            kkt = ActiveSetFactor(self.qp, active, upper, self.max_borders)
+        except SingularActiveSetError:
+            self.g = None  # not known optimal any more: the next move starts afresh
+            return
+        self.state = ActiveSetState(kkt, start.x, start.mu)
+        self._ray_end = None
 
     def rewind(self, segment: PathSegment, g: np.ndarray, back: float | None = None) -> None:
         """Put the state on ``segment`` (of the last ray) at linear cost ``g``.
@@ -315,12 +337,19 @@ class PathSolver:
         The active set is moved back by undoing the changes after the segment on the
         current factorization (borders), or refactorized when there are many. With
         ``back`` (``t`` of the chosen point less the ray's end, on its last segment) the
-        point moves along that segment, without a solve.
+        point moves along that segment, without a solve, while the state is still the
+        ray's end.
         """
         t0 = time.process_time()
         try:
             state = self.state
-            if back is not None and state is not None and state.rate is not None:
+            # Only while the state is still where the ray left it, on the segment's active
+            # set: a move in between puts it elsewhere, and a homotopy that failed after a
+            # change leaves its factorization changed in place.
+            if back is not None and state is not None and state is self._ray_end \
+                    and state.rate is not None \
+                    and np.array_equal(state.kkt.active, segment.active) \
+                    and np.array_equal(state.kkt.upper, segment.upper):
                 dx, dmu = state.rate
                 self.state = ActiveSetState(state.kkt, state.x + back * dx,
                                             state.mu + back * dmu, state.rate)
