@@ -665,3 +665,20 @@ def test_the_next_piece_after_a_failed_ray_is_exact(monkeypatch):
         _value, ref_grad, _x = _local_dual(agent.subproblem, agent.rows, other + e)
         grad = ray.coupling[-1] + (1.0 - ray.t[-1]) * ray.rate[-1]
         np.testing.assert_allclose(grad, ref_grad, atol=1e-6 * (1 + np.abs(ref_grad).max()))
+
+
+def test_a_piece_after_huge_multipliers_is_exact():
+    """From multipliers of 1e43 back to 1 (a request the fuzzer sent): the point of the
+    final active set is solved afresh, not carried along the long path."""
+    sub = random_problem(2, 6, 3, seed=90).subproblems[0]
+    agent = LocalAgent(sub)
+    rows = agent.rows.size
+    agent.piece(np.linspace(-1.0, 1.0, rows))
+    huge = np.full(rows, 1.0)
+    huge[0] = 2.2300745198530623e43
+    try:
+        agent.piece(huge)  # answered, or refused with a clear error: either may happen
+    except AgentError as err:
+        assert err.kind == "solver"
+    for lam in (np.linspace(-1.0, 1.0, rows), np.array([-8.636e-78, 0.0, 1.0])[:rows]):
+        _assert_exact(agent.piece(lam), sub, agent.rows, lam)

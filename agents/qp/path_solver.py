@@ -258,6 +258,12 @@ class PathSolver:
         return max(1, changes)
 
     def _accept(self, state: ActiveSetState, g: np.ndarray) -> None:
+        # The point of the final active set solved afresh: a homotopy's point is carried
+        # along its path, and over a long one (from multipliers of 1e43 back to 1, as a
+        # fuzzed request did) its rounding is that of the path's largest data.
+        kkt = state.kkt
+        x, mu = kkt.solve(g, kkt.active_values(self.bl, self.bu))
+        state = ActiveSetState(kkt, x, mu)
         self._check(state, g)
         self.state = state
         self.g = np.array(g, dtype=float)
