@@ -543,9 +543,10 @@ def test_phase_times_are_disjoint(monkeypatch):
 
 
 @pytest.mark.parametrize("kind", DEGENERATE)
-def test_a_commit_on_the_last_segment_moves_along_it(kind):
-    """A point chosen on a ray's last segment is reached along that segment (no solve):
-    the agent's point, piece and next ray there are exact (independent solver)."""
+def test_a_commit_on_the_last_segment_is_exact(kind):
+    """A point chosen on a ray's last segment (the agent's state is at the ray's end, on
+    that segment's set): the agent's point, piece and next ray there are exact
+    (independent solver)."""
     rng = np.random.default_rng(21)
     checked = 0
     for probe, agent in zip(_agents(kind, 6, size=20), _agents(kind, 6, size=20), strict=True):
@@ -577,9 +578,8 @@ def test_a_commit_on_the_last_segment_moves_along_it(kind):
 
 
 def test_a_commit_after_a_point_request_is_still_exact():
-    """A point request between a ray and its commit moves the agent elsewhere: the commit
-    then cannot move along the ray's last segment and must still land exactly (the case
-    the fuzzer found)."""
+    """A point request between a ray and a commit on it moves the agent elsewhere: the
+    commit is then void and the next answer is exact."""
     rng = np.random.default_rng(5)
     checked = 0
     for agent in _agents("generic", 7, size=20):
@@ -597,7 +597,8 @@ def test_a_commit_after_a_point_request_is_still_exact():
 
 def test_a_commit_after_a_failed_extension_is_still_exact(monkeypatch):
     """An extension that fails after a change has changed the factorization of the ray's
-    end in place: a commit on the ray's last segment must still land exactly."""
+    end in place: a commit on the ray's last segment must still land exactly, and the
+    next ray must follow the right active set."""
     import agents.qp.path_solver as path_solver
     from agents.qp.homotopy import HomotopyError
 

@@ -62,15 +62,11 @@ class ActiveSetState:
         Factorization of the active set (updated in place by :func:`follow`).
     x, mu : ndarray
         Primal point and signed stacked multipliers at the current data.
-    rate : (ndarray, ndarray) or None
-        ``(dx, dmu)`` per unit of ``t`` on the last segment of the homotopy that ended
-        here (the point is affine in ``t`` there); ``None`` otherwise.
     """
 
     kkt: ActiveSetFactor
     x: np.ndarray
     mu: np.ndarray
-    rate: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def active(self) -> np.ndarray:
@@ -238,7 +234,7 @@ def follow(
         if stop:
             if record:
                 segments[-1].t1 = t
-            return ActiveSetState(kkt, x, mu, (dx, dmu)), segments, t, changes
+            return ActiveSetState(kkt, x, mu), segments, t, changes
         step, row, joins, upper = rays.ratio_test(kkt, in_active, Cx, Cdx, mu, dmu, t,
                                                   t_end - t, dx_max)
         if row < 0:
@@ -246,7 +242,7 @@ def follow(
             mu = mu + (t_end - t) * dmu
             if record:
                 segments[-1].t1 = t_end
-            return ActiveSetState(kkt, x, mu, (dx, dmu)), segments, t_end, changes
+            return ActiveSetState(kkt, x, mu), segments, t_end, changes
         stalls = stalls + 1 if step <= 0.0 else 0
         kinks += step > 0.0
         if stalls > max_stalls:

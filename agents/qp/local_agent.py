@@ -180,8 +180,7 @@ class LocalAgent:
         while j > 0 and segs[j].t0 > t:
             j -= 1
         lam = pending.lam + t * pending.d
-        back = t - pending.t_reached if j == len(segs) - 1 else None
-        self._solver.rewind(segs[j], self._g(lam), back)
+        self._solver.rewind(segs[j], self._g(lam))
         self._lam = lam
 
     def _move(self, lam: np.ndarray) -> int:
@@ -324,6 +323,9 @@ class LocalAgent:
         lam = self._check_lam(lam)
         self._commit(commit)
         self._move(lam)
+        # The reported solution from the active set's KKT system, not a point moved along
+        # the last ray (whose rounding is that of the ray).
+        self._solver.resolve()
         st = self._solver.state
         assert st is not None
         x, mu = st.x.copy(), st.mu

@@ -104,8 +104,6 @@ class PathSolver:
         self.ipm_tol = ipm_tol
         self.max_borders = max_borders
         self.state: ActiveSetState | None = None
-        #: The state the last ray left (a rewind may move along its last segment).
-        self._ray_end: ActiveSetState | None = None
         self.g: np.ndarray | None = None
         self.bl = qp.bl.copy()
         self.bu = qp.bu.copy()
@@ -123,7 +121,6 @@ class PathSolver:
         self.bl = np.asarray(bl, dtype=float).copy()
         self.bu = np.asarray(bu, dtype=float).copy()
         self.g = None  # the state is no longer known optimal
-        self._ray_end = None
 
     def suggest(self, active: np.ndarray, upper: np.ndarray,
                 *alternatives: tuple[np.ndarray, np.ndarray], budget: int | None = None
@@ -257,6 +254,14 @@ class PathSolver:
         self._accept(state, g)
         return max(1, changes)
 
+    def resolve(self) -> None:
+        """The current point solved afresh on the current active set and linear cost."""
+        if self.state is None or self.g is None:
+            return
+        kkt = self.state.kkt
+        x, mu = kkt.solve(self.g, kkt.active_values(self.bl, self.bu))
+        self.state = ActiveSetState(kkt, x, mu)
+
     def _accept(self, state: ActiveSetState, g: np.ndarray) -> None:
         # The point of the final active set solved afresh: a homotopy's point is carried
         # along its path, and over a long one (from multipliers of 1e43 back to 1, as a
@@ -320,7 +325,6 @@ class PathSolver:
         if changes == 0:
             self.stats.served += 1
         self.state = state
-        self._ray_end = state
         self.g = self.g + t * dg
         return segments, t
 
@@ -335,33 +339,17 @@ class PathSolver:
             self.g = None  # not known optimal any more: the next move starts afresh
             return
         self.state = ActiveSetState(kkt, start.x, start.mu)
-        self._ray_end = None
 
-    def rewind(self, segment: PathSegment, g: np.ndarray, back: float | None = None) -> None:
+    def rewind(self, segment: PathSegment, g: np.ndarray) -> None:
         """Put the state on ``segment`` (of the last ray) at linear cost ``g``.
 
         The active set is moved back by undoing the changes after the segment on the
-        current factorization (borders), or refactorized when there are many. With
-        ``back`` (``t`` of the chosen point less the ray's end, on its last segment) the
-        point moves along that segment, without a solve, while the state is still the
-        ray's end.
+        current factorization (borders), or refactorized when there are many; the point
+        is solved afresh there.
         """
         t0 = time.process_time()
         try:
-            state = self.state
-            # Only while the state is still where the ray left it, on the segment's active
-            # set: a move in between puts it elsewhere, and a homotopy that failed after a
-            # change leaves its factorization changed in place.
-            if back is not None and state is not None and state is self._ray_end \
-                    and state.rate is not None \
-                    and np.array_equal(state.kkt.active, segment.active) \
-                    and np.array_equal(state.kkt.upper, segment.upper):
-                dx, dmu = state.rate
-                self.state = ActiveSetState(state.kkt, state.x + back * dx,
-                                            state.mu + back * dmu, state.rate)
-                self.g = np.array(g, dtype=float)
-            else:
-                self._rewind(segment, g)
+            self._rewind(segment, g)
         finally:
             self.stats.rewind_s += time.process_time() - t0
             self.stats.rewinds += 1
