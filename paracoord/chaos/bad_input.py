@@ -279,14 +279,22 @@ def forged_replies(ctx: CaseContext) -> list[dict[str, Any]]:
                 RogueAgentServer.mode = mode
                 problem = random_problem(3, 12, 5, seed=40 + k)
                 reference = reference_solution(problem)
-                verdict, result, detail, elapsed = ctx.tally.judge(
-                    problem, reference, lambda p=problem: client.solve(p, agents=3), 90.0)
-                status = client.status()
-                replies = status.rejected.get("replies") or {}
-                by_sender = replies.get("by_sender", {})
-                last = (replies.get("last") or {})
-                rec = next((r for r in (result.info.get("recoveries", []) if result else [])
-                            if r.get("failed_agent") == "a2"), None)
+                before = ((client.status().rejected.get("replies") or {})
+                          .get("by_sender", {}).get("a2", 0))
+                # The coordinator takes the first three live agents it sees: a2 is one of
+                # them unless its liveliness token was not seen in that moment, and then
+                # the rogue was never asked; the solve is run again (at most twice more).
+                for _attempt in range(3):
+                    verdict, result, detail, elapsed = ctx.tally.judge(
+                        problem, reference, lambda p=problem: client.solve(p, agents=3), 90.0)
+                    status = client.status()
+                    replies = status.rejected.get("replies") or {}
+                    by_sender = replies.get("by_sender", {})
+                    last = (replies.get("last") or {})
+                    rec = next((r for r in (result.info.get("recoveries", []) if result
+                                            else []) if r.get("failed_agent") == "a2"), None)
+                    if rec is not None or by_sender.get("a2", 0) > before:
+                        break
                 named = by_sender.get("a2", 0) > 0 and field.lower() in \
                     (last.get("field", "") + last.get("detail", "")).lower()
                 ok = verdict == "exact" and named and rec is not None and \
