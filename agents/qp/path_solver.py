@@ -256,19 +256,19 @@ class PathSolver:
 
     def resolve(self) -> None:
         """The current point solved afresh on the current active set and linear cost."""
-        if self.state is None or self.g is None:
-            return
-        kkt = self.state.kkt
-        x, mu = kkt.solve(self.g, kkt.active_values(self.bl, self.bu))
-        self.state = ActiveSetState(kkt, x, mu)
+        if self.state is not None and self.g is not None:
+            self.state = self._solved(self.state.kkt, self.g)
+
+    def _solved(self, kkt: ActiveSetFactor, g: np.ndarray) -> ActiveSetState:
+        """The point and multipliers of ``kkt``'s active set at linear cost ``g``."""
+        x, mu = kkt.solve(g, kkt.active_values(self.bl, self.bu))
+        return ActiveSetState(kkt, x, mu)
 
     def _accept(self, state: ActiveSetState, g: np.ndarray) -> None:
         # The point of the final active set solved afresh: a homotopy's point is carried
         # along its path, and over a long one (from multipliers of 1e43 back to 1, as a
         # fuzzed request did) its rounding is that of the path's largest data.
-        kkt = state.kkt
-        x, mu = kkt.solve(g, kkt.active_values(self.bl, self.bu))
-        state = ActiveSetState(kkt, x, mu)
+        state = self._solved(state.kkt, g)
         self._check(state, g)
         self.state = state
         self.g = np.array(g, dtype=float)
@@ -377,8 +377,7 @@ class PathSolver:
                 kkt = None
         if kkt is None:
             kkt = ActiveSetFactor(self.qp, segment.active, segment.upper, self.max_borders)
-        x, mu = kkt.solve(g, kkt.active_values(self.bl, self.bu))
-        self.state = ActiveSetState(kkt, x, mu)
+        self.state = self._solved(kkt, g)
         self.g = np.array(g, dtype=float)
 
     # -- values ------------------------------------------------------------------------------
