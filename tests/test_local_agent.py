@@ -542,6 +542,36 @@ def test_phase_times_are_disjoint(monkeypatch):
     assert stats["rewind_s"] == pytest.approx(7.0)
 
 
+def _assert_next_ray_exact(agent: LocalAgent, start: np.ndarray,
+                           rng: np.random.Generator) -> None:
+    """A ray from ``start`` ends where the independent solver says (the agent followed the
+    right active set from there)."""
+    e = rng.normal(scale=2.0, size=start.size)
+    ray = agent.trace(e, 1.0)
+    _value, ref_grad, _x = _local_dual(agent.subproblem, agent.rows, start + e)
+    grad = ray.coupling[-1] + (1.0 - ray.t[-1]) * ray.rate[-1]
+    np.testing.assert_allclose(grad, ref_grad, atol=1e-6 * (1 + np.abs(ref_grad).max()))
+
+
+def _fails_after_one_change(monkeypatch, call) -> None:
+    """``call()`` with every homotopy failing after its first change (in place)."""
+    import agents.qp.path_solver as path_solver
+    from agents.qp.homotopy import HomotopyError
+
+    real = path_solver.follow
+
+    def failing(*args, **kwargs):
+        real(*args, **{**kwargs, "max_changes": 1})
+        raise HomotopyError("injected after one change")
+
+    monkeypatch.setattr(path_solver, "follow", failing)
+    try:
+        with pytest.raises(AgentError, match="injected"):
+            call()
+    finally:
+        monkeypatch.setattr(path_solver, "follow", real)
+
+
 @pytest.mark.parametrize("kind", DEGENERATE)
 def test_a_commit_on_the_last_segment_is_exact(kind):
     """A point chosen on a ray's last segment (the agent's state is at the ray's end, on
@@ -567,12 +597,7 @@ def test_a_commit_on_the_last_segment_is_exact(kind):
         _v, _g, x_ref = _local_dual(agent.subproblem, agent.rows, mid)
         np.testing.assert_allclose(report.x, x_ref, atol=1e-6 * (1 + np.abs(x_ref).max()))
         _assert_exact(agent.piece(mid), agent.subproblem, agent.rows, mid)
-        e = rng.normal(scale=2.0, size=lam.size)
-        ray = agent.trace(e, 1.0)
-        _value, ref_grad, _x = _local_dual(agent.subproblem, agent.rows, mid + e)
-        h = 1.0 - ray.t[-1]
-        grad = ray.coupling[-1] + h * ray.rate[-1]
-        np.testing.assert_allclose(grad, ref_grad, atol=1e-6 * (1 + np.abs(ref_grad).max()))
+        _assert_next_ray_exact(agent, mid, rng)
         checked += 1
     assert checked > 0
 
@@ -599,9 +624,6 @@ def test_a_commit_after_a_failed_extension_is_still_exact(monkeypatch):
     """An extension that fails after a change has changed the factorization of the ray's
     end in place: a commit on the ray's last segment must still land exactly, and the
     next ray must follow the right active set."""
-    import agents.qp.path_solver as path_solver
-    from agents.qp.homotopy import HomotopyError
-
     rng = np.random.default_rng(8)
     checked = 0
     for probe, agent in zip(_agents("generic", 9, size=20), _agents("generic", 9, size=20),
@@ -615,57 +637,29 @@ def test_a_commit_after_a_failed_extension_is_still_exact(monkeypatch):
         t_end = 0.5 * (kinks[1] + kinks[2])
         agent.piece(lam)
         trace = agent.trace(d, t_end)
-        real = path_solver.follow
-
-        def failing(*args, real=real, **kwargs):
-            real(*args, **{**kwargs, "max_changes": 1})
-            raise HomotopyError("injected after one change")
-
-        monkeypatch.setattr(path_solver, "follow", failing)
-        with pytest.raises(AgentError, match="injected"):
-            agent.trace(d, 1.0, extend=True)
-        monkeypatch.setattr(path_solver, "follow", real)
+        _fails_after_one_change(monkeypatch, lambda a=agent, d=d: a.trace(d, 1.0, extend=True))
         t_star = trace.t[-1] + 0.5 * (t_end - trace.t[-1])
         mid = lam + t_star * d
         _assert_exact(agent.piece(mid, commit=t_star), agent.subproblem, agent.rows, mid)
-        # The next ray from there follows the right active set (independent solver at
-        # its end).
-        e = rng.normal(scale=2.0, size=lam.size)
-        ray = agent.trace(e, 1.0)
-        _value, ref_grad, _x = _local_dual(agent.subproblem, agent.rows, mid + e)
-        grad = ray.coupling[-1] + (1.0 - ray.t[-1]) * ray.rate[-1]
-        np.testing.assert_allclose(grad, ref_grad, atol=1e-6 * (1 + np.abs(ref_grad).max()))
+        _assert_next_ray_exact(agent, mid, rng)
         checked += 1
     assert checked > 0
 
 
 def test_the_next_piece_after_a_failed_ray_is_exact(monkeypatch):
     """A ray that fails after a change leaves the factorization changed in place: the
-    agent's next answer (no commit) must still be exact, and so must the ray after it."""
-    import agents.qp.path_solver as path_solver
-    from agents.qp.homotopy import HomotopyError
-
+    agent's next ray (rays carry no certificate) and its next piece must still be exact."""
     rng = np.random.default_rng(12)
     for agent in _agents("generic", 10, size=20):
         lam = rng.normal(size=agent.rows.size)
         agent.piece(lam)
-        real = path_solver.follow
-
-        def failing(*args, real=real, **kwargs):
-            real(*args, **{**kwargs, "max_changes": 1})
-            raise HomotopyError("injected after one change")
-
-        monkeypatch.setattr(path_solver, "follow", failing)
-        with pytest.raises(AgentError, match="injected"):
-            agent.trace(rng.normal(scale=4.0, size=lam.size), 1.0)
-        monkeypatch.setattr(path_solver, "follow", real)
+        d = rng.normal(scale=4.0, size=lam.size)
+        _fails_after_one_change(monkeypatch, lambda a=agent, d=d: a.trace(d, 1.0))
+        _assert_next_ray_exact(agent, lam, rng)
+        agent.trace(np.zeros_like(lam), 0.0, commit=0.0)  # back at lam
         other = lam + rng.normal(scale=2.0, size=lam.size)
         _assert_exact(agent.piece(other), agent.subproblem, agent.rows, other)
-        e = rng.normal(scale=2.0, size=lam.size)
-        ray = agent.trace(e, 1.0)
-        _value, ref_grad, _x = _local_dual(agent.subproblem, agent.rows, other + e)
-        grad = ray.coupling[-1] + (1.0 - ray.t[-1]) * ray.rate[-1]
-        np.testing.assert_allclose(grad, ref_grad, atol=1e-6 * (1 + np.abs(ref_grad).max()))
+        _assert_next_ray_exact(agent, other, rng)
 
 
 def test_a_piece_after_huge_multipliers_is_exact():
