@@ -322,10 +322,10 @@ class LocalAgent:
         """Local primal solution at ``lam`` with its KKT residual for the original problem."""
         lam = self._check_lam(lam)
         self._commit(commit)
-        self._move(lam)
-        # The reported solution from the active set's KKT system, not a point moved along
-        # the last ray (whose rounding is that of the ray).
-        self._solver.resolve()
+        if not self._move(lam):
+            # A move that changed the set solved its point afresh; without a change the
+            # point may be the last ray's end, carried along the ray with its rounding.
+            self._solver.resolve()
         st = self._solver.state
         assert st is not None
         x, mu = st.x.copy(), st.mu
