@@ -37,7 +37,6 @@ import numpy as np
 
 from agents.qp.errors import AgentError
 from agents.qp.local_agent import AgentSettings, LocalAgent
-from agents.qp.support import coupling_support
 from protocol.problem import CoupledProblem, Subproblem
 
 AGENT_METHODS = ("piece", "trace", "update", "point", "augmented", "primal", "recenter",
@@ -100,8 +99,6 @@ class AgentTransport(ABC):
 def _dispatch(agent: LocalAgent, method: str, args: Sequence[Any]) -> Any:
     if method not in AGENT_METHODS:
         raise AgentError(agent.name, "protocol", f"unknown method {method!r}")
-    if method == "support":
-        return coupling_support(agent.subproblem, agent.rows, *args)
     if method == "update":
         (vectors,) = args
         return agent.update_vectors(**vectors)

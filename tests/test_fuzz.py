@@ -183,6 +183,28 @@ def test_fuzz_agent_solve_handler(agent_side):
     assert server.rejections.total > 0
 
 
+@pytest.mark.parametrize("method", ["piece", "point", "primal", "support"])
+@pytest.mark.parametrize("bad_lam", [lambda rows: np.float64(1.0), lambda rows: np.ones(rows - 1),
+                                     lambda rows: np.full(rows, np.nan)],
+                         ids=["scalar", "short", "nan"])
+def test_agent_refuses_a_lam_of_the_wrong_shape_as_a_protocol_error(agent_side, method, bad_lam,
+                                                                     caplog):
+    _problem, sub, _server, bus = agent_side
+    rows = int(sub.touched_rows().size)
+    lam = bad_lam(rows)
+    request = SolveRequest(request_id=f"bad-{method}-{lam.size}-{np.isnan(lam).any()}",
+                           method=method, lam=lam, problem_id="preloaded", subproblem=sub.name)
+    with caplog.at_level("ERROR"):
+        reply = _reply(bus, keys.agent_solve("fz", sub.name), encode_message(request))
+    assert isinstance(reply, ErrorReply) and reply.kind == "protocol", reply
+    assert ("shape" in reply.detail) != bool(np.isnan(lam).any()), reply.detail
+    crashes = [r for r in caplog.records if r.name == "paracoord.agent"]
+    assert not crashes  # refused, not a crash logged with its traceback
+    good = request.model_copy(update={"request_id": f"good-{method}", "lam": np.ones(rows)})
+    assert not isinstance(_reply(bus, keys.agent_solve("fz", sub.name), encode_message(good)),
+                          ErrorReply)
+
+
 def test_fuzz_agent_info_assign_update_handlers(agent_side):
     problem, _sub, _server, bus = agent_side
     other = problem.subproblems[1]

@@ -43,6 +43,7 @@ from agents.qp.homotopy import PathSegment
 from agents.qp.local_qp import LocalQP
 from agents.qp.path_solver import PathSolver
 from agents.qp.piece import DualPiece, DualPoint, DualTrace, PrimalReport
+from agents.qp.support import coupling_support
 from protocol.linalg import is_positive_definite
 from protocol.problem import Subproblem, as_csr
 
@@ -381,6 +382,21 @@ class LocalAgent:
         self._set_linear_cost()
         self._pending = None
         return step
+
+    def support(self, y: np.ndarray) -> float:
+        """``min y' M_i x`` over the local feasible set, for infeasibility certificates.
+
+        Parameters
+        ----------
+        y : (t,) ndarray
+            Direction in the agent's coupling coordinates.
+
+        Returns
+        -------
+        float
+            ``-inf`` when the local problem is unbounded along ``-M_i' y``.
+        """
+        return coupling_support(self.subproblem, self.rows, self._check_lam(y, "direction"))
 
     def ray(self, d: np.ndarray) -> float:
         """How far ``d`` is from a direction of unbounded descent room of the local problem.

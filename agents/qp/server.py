@@ -30,7 +30,6 @@ import numpy as np
 from agents.qp.errors import AgentError
 from agents.qp.fallback import LocalPlan, LocalPlanSample, advance_plan
 from agents.qp.local_agent import AgentSettings, LocalAgent
-from agents.qp.support import coupling_support
 from agents.qp.wire import piece_to_msg, point_to_msg, primal_to_msg, trace_to_msg
 from protocol import keys
 from protocol.bus.base import Bus, Declaration, ReplyCache, close_all
@@ -441,8 +440,7 @@ class AgentServer:
         if method == "support":
             if msg.lam is None:
                 raise ProtocolError("support request without direction", "lam")
-            value = coupling_support(agent.subproblem, agent.rows, np.asarray(msg.lam, dtype=float))
-            return ValueReply(request_id=rid, value=value)
+            return ValueReply(request_id=rid, value=agent.support(np.asarray(msg.lam, dtype=float)))
         return RecenterReply(request_id=rid, step=float(agent.recenter()))
 
     # -- lifetime ------------------------------------------------------------------------
