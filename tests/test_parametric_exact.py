@@ -6,7 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from coordinator.parametric import ParametricSettings, solve_parametric
@@ -29,6 +29,9 @@ def _solve(problem):
     seed=st.integers(0, 10_000),
     kind=st.sampled_from(FEASIBLE_KINDS),
 )
+# More general rows than variables: a variable's border once read its column of H at a
+# row border's index (found by 600 examples a test).
+@example(subsystems=5, size=5, coupling=19, seed=687, kind="mixed")
 def test_parametric_matches_centralized(subsystems, size, coupling, seed, kind):
     problem = random_problem(subsystems, size, coupling, seed=seed, kind=kind)
     reference = oracle(problem)

@@ -376,15 +376,18 @@ class ActiveSetFactor:
         if kind not in (_VAR, _ROW):
             return out
         kinds, idx = self._kind[:nb], self._idx[:nb]
+        # A border's index is a variable's or a general row's, by its kind: each column is
+        # read only at the indices of its own kind (there may be more rows than variables).
+        var = kinds == _VAR
         if kind == _VAR:
             assert var_columns is not None
             col_h, col_g = var_columns
-            out[:nb] = np.where(kinds == _VAR, col_h[idx], 0.0) + np.where(
-                kinds == _ROW, col_g[np.minimum(idx, qp.G.shape[0] - 1)], 0.0)
+            row = kinds == _ROW
+            out[:nb][var] = col_h[idx[var]]
+            out[:nb][row] = col_g[idx[row]]
             out[nb] = self._hdiag[index]
         else:
-            row = _column_of(qp.G, index, qp.n)
-            out[:nb] = np.where(kinds == _VAR, row[np.minimum(idx, qp.n - 1)], 0.0)
+            out[:nb][var] = _column_of(qp.G, index, qp.n)[idx[var]]
         return out
 
     def _add_border(self, kind: int, index: int) -> None:
