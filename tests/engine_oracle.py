@@ -20,7 +20,8 @@ def oracle(problem: CoupledProblem, large: bool = False) -> SolveResult:
     constraints) the interior-point solvers stop with x errors around 1e-5
     although their objective is accurate to 1e-10. For large instances
     (``large=True``, thousands of variables) proxsuite is too slow at this
-    tolerance, and PIQP is cross-checked against Clarabel instead.
+    tolerance, and PIQP is cross-checked against Clarabel instead. When the two
+    disagree on the status, a third solver decides by majority.
     """
     if large:
         reference = solve_centralized(problem, solver="piqp", tol=1e-10)
@@ -28,7 +29,14 @@ def oracle(problem: CoupledProblem, large: bool = False) -> SolveResult:
     else:
         reference = solve_centralized(problem, solver="proxsuite", tol=1e-11)
         other = solve_centralized(problem, solver="piqp", tol=1e-10)
-    assert other.status == reference.status, (other.status, reference.status)
+    if other.status != reference.status:
+        # A third solver decides: proxsuite at 1e-11 once called a feasible PSD instance
+        # (PIQP and Clarabel optimal, at the same objective) primal infeasible.
+        third = solve_centralized(problem, solver="proxsuite", tol=1e-9) if large \
+            else solve_centralized(problem, solver="clarabel", tol=1e-10)
+        agreeing = [r for r in (reference, other) if r.status == third.status]
+        assert agreeing, (reference.status, other.status, third.status)
+        reference, other = agreeing[0], third
     if reference.status == "optimal":
         assert abs(other.objective - reference.objective) <= 1e-7 * (1 + abs(other.objective))
     return reference

@@ -32,6 +32,8 @@ def _solve(problem):
 # More general rows than variables: a variable's border once read its column of H at a
 # row border's index (found by 600 examples a test).
 @example(subsystems=5, size=5, coupling=19, seed=687, kind="mixed")
+# proxsuite at 1e-11 calls this feasible instance infeasible: the oracle's third solver.
+@example(subsystems=6, size=5, coupling=6, seed=2, kind="psd")
 def test_parametric_matches_centralized(subsystems, size, coupling, seed, kind):
     problem = random_problem(subsystems, size, coupling, seed=seed, kind=kind)
     reference = oracle(problem)
