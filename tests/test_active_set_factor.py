@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.sparse as sp
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from agents.qp.kkt import ActiveSetFactor
@@ -85,6 +85,9 @@ def _check_projection(kkt: ActiveSetFactor, qp: LocalQP, row: int) -> None:
 
 @given(seed=st.integers(0, 2**32 - 1), n=st.sampled_from([24, 90, 200]),
        max_borders=st.sampled_from([3, 24]))
+# The first set holds nearly dependent rows (smallest singular value 1.6e-5); once they
+# left, solves on borders over that base had stationarity 1e-8 instead of 1e-16.
+@example(seed=4661031, n=90, max_borders=24)
 def test_projections_and_solves_follow_every_change_of_the_active_set(
         seed: int, n: int, max_borders: int) -> None:
     # n = 24: the dense base; n = 90: the banded base (its KKT system above 64 unknowns);

@@ -17,13 +17,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agents.qp.homotopy import _RayData
+from agents.qp.kkt import kink_kernels
 from agents.qp.local_agent import LocalAgent
 from agents.qp.local_qp import DENSE_OPERATORS, LocalQP
 from coordinator.parametric import solve_parametric
 from coordinator.transport import InProcessTransport
 from plants.random_qp import random_problem
 from tests.engine_oracle import UNIQUE_X_KINDS, assert_matches, max_local_violation, oracle
-from tests.test_active_set_factor import _random_qp
+from tests.test_active_set_factor import _random_qp, _stacked_rows
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -37,6 +38,27 @@ def _ray_data(rng: np.random.Generator, qp: LocalQP, moving: bool) -> _RayData:
     zero = np.zeros(qp.n_rows)
     return _RayData(qp, bl, zero if dbl is None else dbl, bu, zero if dbu is None else dbu,
                     rng.standard_normal(qp.n))
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_the_compiled_kkt_residual_is_the_dense_one(seed):
+    rng = np.random.default_rng(seed)
+    qp = _random_qp(rng, SPARSE)
+    assert not qp.dense
+    active = np.sort(np.concatenate([[0], rng.choice(np.arange(1, qp.n_rows), 20,
+                                                     replace=False)])).astype(np.int64)
+    x, g = rng.standard_normal(qp.n), rng.standard_normal(qp.n)
+    mu, h = rng.standard_normal(qp.n_rows), rng.standard_normal(active.size)
+    H, G, GT = qp.H, qp.G, qp.GT
+    compiled = kink_kernels().kkt_residual(x, mu, g, h, qp.n, active, H.indptr, H.indices,
+                                           H.data, G.indptr, G.indices, G.data, GT.indptr,
+                                           GT.indices, GT.data)
+    C = _stacked_rows(qp)
+    Hx, Cmu, Cx = H.toarray() @ x, C.T @ mu, C[active] @ x
+    stationarity = np.abs(Hx + g + Cmu) / (1 + np.abs(Hx) + np.abs(g) + np.abs(Cmu))
+    primal = np.abs(Cx - h) / (1 + np.abs(Cx) + np.abs(h))
+    assert compiled == pytest.approx(max(stationarity.max(), primal.max()), rel=1e-12)
 
 
 @settings(max_examples=60, deadline=None)

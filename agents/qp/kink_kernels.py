@@ -24,8 +24,8 @@ from agents.qp.kkt import BORDER_ROW as _ROW
 from agents.qp.kkt import BORDER_VAR as _VAR
 
 __all__ = [
-    "advance", "border_column", "extend_borders", "project_row", "ratio_test", "solve_point",
-    "solve_rhs", "warm_up",
+    "advance", "border_column", "extend_borders", "kkt_residual", "project_row", "ratio_test",
+    "solve_point", "solve_rhs", "warm_up",
 ]
 
 #: Arrays of every kernel (numba types them by their dtype and layout at the first call).
@@ -113,6 +113,34 @@ def _row_dot(indptr: Array, indices: Array, data: Array, i: int, v: Array) -> fl
     for k in range(indptr[i], indptr[i + 1]):
         acc += data[k] * v[indices[k]]
     return acc
+
+
+@numba.njit(cache=True, nogil=True)
+def kkt_residual(x: Array, mu: Array, g: Array, h: Array, n: int, active: Array,
+                 H_indptr: Array, H_indices: Array, H_data: Array, G_indptr: Array,
+                 G_indices: Array, G_data: Array, GT_indptr: Array, GT_indices: Array,
+                 GT_data: Array) -> float:
+    """Largest relative residual of an active set's KKT system at ``(x, mu)``.
+
+    Stationarity ``H x + g + C' mu`` and the active rows ``C_W x - h``, each entry over
+    ``1 +`` the sum of its terms' magnitudes (what rounding alone can leave).
+    """
+    worst = 0.0
+    for j in range(n):
+        hx = _row_dot(H_indptr, H_indices, H_data, j, x)
+        cmu = mu[j]
+        for k in range(GT_indptr[j], GT_indptr[j + 1]):
+            cmu += GT_data[k] * mu[n + GT_indices[k]]
+        r = abs(hx + g[j] + cmu) / (1.0 + abs(hx) + abs(g[j]) + abs(cmu))
+        if r > worst:
+            worst = r
+    for k in range(active.size):
+        a = active[k]
+        cx = x[a] if a < n else _row_dot(G_indptr, G_indices, G_data, a - n, x)
+        r = abs(cx - h[k]) / (1.0 + abs(cx) + abs(h[k]))
+        if r > worst:
+            worst = r
+    return worst
 
 
 @numba.njit(cache=True, nogil=True)
@@ -414,4 +442,6 @@ def warm_up() -> None:
     solve_point(f2, s0, x, f2, 2, 2, i2, b2, i2, none, 0, m2, m2, lu_t, piv, i2, i2,
                 img.indptr, img.indices, img.data, GT.indptr, GT.indices, GT.data)
     advance(f2, f2, f2, f2, f2, 0.0, 0, 0.0, False, f2, f2, f2)
+    kkt_residual(f2, f2, f2, f2, 2, i2, img.indptr, img.indices, img.data, G.indptr, G.indices,
+                 G.data, GT.indptr, GT.indices, GT.data)
     _WARM.append(True)

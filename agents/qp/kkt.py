@@ -224,6 +224,9 @@ class ReducedKKT:
         return Q
 
 
+#: Relative KKT residual of a bordered solve beyond which the set is refactorized.
+_RESIDUAL_TOL = 1e-9
+
 #: Kinds of the borders of :class:`ActiveSetFactor` (the compiled kernels use the same).
 BORDER_FIX, BORDER_VAR, BORDER_ROW, BORDER_DROP = 0, 1, 2, 3
 _FIX, _VAR, _ROW, _DROP = BORDER_FIX, BORDER_VAR, BORDER_ROW, BORDER_DROP
@@ -286,6 +289,7 @@ class ActiveSetFactor:
         self.qp = qp
         self.max_borders = max_borders
         self.refactorizations = 0
+        self.inaccurate_solves = 0
         self._hdiag = qp.H.diagonal()
         self._rebase(np.asarray(active, dtype=np.int64), np.asarray(upper, dtype=bool))
 
@@ -572,11 +576,36 @@ class ActiveSetFactor:
             If the active set is linearly dependent.
         """
         try:
-            return self._solve(g, h)
+            x, mu = self._solve(g, h)
         except np.linalg.LinAlgError:
             # Singular borders: refactorize (raises SingularActiveSetError if dependent).
             self._rebase(self.active, self.upper)
             return self._solve(g, h)
+        if self._nb and not self._accurate(g, h, x, mu):
+            # Borders on a base of nearly dependent rows carry its conditioning into every
+            # solve after those rows left (stationarity 1e-8 where a fresh factorization of
+            # the same, well-conditioned set gives 1e-16): refactorize the current set.
+            self.inaccurate_solves += 1
+            self._rebase(self.active, self.upper)
+            x, mu = self._solve(g, h)
+        return x, mu
+
+    def _accurate(self, g: np.ndarray, h: np.ndarray, x: np.ndarray, mu: np.ndarray) -> bool:
+        """Whether ``(x, mu)`` solves the active set's KKT system to rounding level."""
+        qp = self.qp
+        if not qp.dense:
+            H, G, GT = qp.H, qp.G, qp.GT
+            worst = kink_kernels().kkt_residual(
+                x, mu, np.ascontiguousarray(g, dtype=float), np.ascontiguousarray(h, dtype=float),
+                qp.n, self.active, H.indptr, H.indices, H.data, G.indptr, G.indices, G.data,
+                GT.indptr, GT.indices, GT.data)
+            return worst <= _RESIDUAL_TOL
+        Hx, Cmu = qp.Hm @ x, qp.transpose_times(mu)
+        stationarity = np.abs(Hx + g + Cmu) / (1.0 + np.abs(Hx) + np.abs(g) + np.abs(Cmu))
+        Cx = qp.rows_times(x)[self.active]
+        primal = np.abs(Cx - h) / (1.0 + np.abs(Cx) + np.abs(h))
+        return max(float(np.max(stationarity, initial=0.0)),
+                   float(np.max(primal, initial=0.0))) <= _RESIDUAL_TOL
 
     def _solve(self, g: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         qp, n = self.qp, self.qp.n
