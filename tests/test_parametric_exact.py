@@ -34,6 +34,8 @@ def _solve(problem):
 @example(subsystems=5, size=5, coupling=19, seed=687, kind="mixed")
 # proxsuite at 1e-11 calls this feasible instance infeasible: the oracle's third solver.
 @example(subsystems=6, size=5, coupling=6, seed=2, kind="psd")
+# A row 1.5e-5 x <= 4.6e-7: PIQP's default certificate called the local set infeasible.
+@example(subsystems=5, size=5, coupling=8, seed=5, kind="mixed")
 def test_parametric_matches_centralized(subsystems, size, coupling, seed, kind):
     problem = random_problem(subsystems, size, coupling, seed=seed, kind=kind)
     reference = oracle(problem)

@@ -109,6 +109,7 @@ class PathSolver:
         self.bu = qp.bu.copy()
         self.stats = PathStats()
         self._ipm = None
+        self._tight_certificates = False  # PIQP's infeasibility certificates at 1e-12
         self._guesses: list[tuple[np.ndarray, np.ndarray]] = []
         self._guess_budget: int | None = None
         if not qp.dense:
@@ -418,6 +419,15 @@ class PathSolver:
                 # without, 17 with) need PIQP's cost scaling; kept from then on.
                 self._ipm = self._new_ipm(g, scale_cost=True)
                 status = self._ipm_solve(tol)
+            if status == piqp.PIQP_PRIMAL_INFEASIBLE and not self._tight_certificates:
+                # PIQP accepts an infeasibility certificate at 1e-4 by default, and a badly
+                # scaled row (1.5e-5 x <= 4.6e-7) made it call a feasible set infeasible.
+                # An LP decides; a feasible set is solved again with tight certificates.
+                if not _feasible(qp, self.bl, self.bu):
+                    raise AgentError(self.name, "infeasible", "local constraints are infeasible")
+                self._tight_certificates = True
+                _tighten_certificates(self._ipm.settings)
+                status = self._ipm_solve(tol)
         finally:
             self.stats.interior_point_s += time.process_time() - t0
         if status in (piqp.PIQP_PRIMAL_INFEASIBLE, piqp.PIQP_DUAL_INFEASIBLE):
@@ -465,6 +475,8 @@ class PathSolver:
         solver = piqp.SparseSolver()
         solver.settings.verbose = False
         solver.settings.preconditioner_scale_cost = scale_cost
+        if self._tight_certificates:
+            _tighten_certificates(solver.settings)
         G = qp.G
         solver.setup(sp.csc_matrix(qp.H), g, sp.csc_matrix(G[:p]), self.bu[n : n + p],
                      sp.csc_matrix(G[p:]), np.full(qp.m, -np.inf), self.bu[n + p :],
@@ -503,6 +515,29 @@ class _OverBudgetError(Exception):
     def __init__(self, changes: int) -> None:
         super().__init__(f"over budget after {changes} changes")
         self.changes = changes
+
+
+#: PIQP's tolerance of its infeasibility certificates once its default (1e-4) misled it.
+_TIGHT_CERTIFICATE = 1e-12
+
+
+def _tighten_certificates(settings: Any) -> None:
+    settings.eps_primal_inf = _TIGHT_CERTIFICATE
+    settings.eps_dual_inf = _TIGHT_CERTIFICATE
+
+
+def _feasible(qp: LocalQP, bl: np.ndarray, bu: np.ndarray) -> bool:
+    """Whether the local constraints ``[bl, bu]`` hold a point (an LP solved by HiGHS)."""
+    import scipy.optimize as so
+
+    n, p = qp.n, qp.p
+    G = sp.csr_matrix(qp.G)
+    bounds = [(lo if np.isfinite(lo) else None, hi if np.isfinite(hi) else None)
+              for lo, hi in zip(bl[:n], bu[:n], strict=True)]
+    res = so.linprog(np.zeros(n), A_ub=G[p:] if qp.m else None,
+                     b_ub=bu[n + p :] if qp.m else None, A_eq=G[:p] if p else None,
+                     b_eq=bu[n : n + p] if p else None, bounds=bounds, method="highs")
+    return res.status != 2
 
 
 def _structurally_independent(qp: LocalQP, active: np.ndarray, weight: np.ndarray) -> np.ndarray:
