@@ -677,3 +677,37 @@ def test_a_piece_after_huge_multipliers_is_exact():
         assert err.kind == "solver"
     for lam in (np.linspace(-1.0, 1.0, rows), np.array([-8.636e-78, 0.0, 1.0])[:rows]):
         _assert_exact(agent.piece(lam), sub, agent.rows, lam)
+
+
+def test_a_failed_move_leaves_the_agent_where_it_was(monkeypatch):
+    """A move whose homotopies all fail after a change (a piece at multipliers of 1e284,
+    as the fuzzer sent, ran PIQP out of iterations) changed the factorization in place:
+    the agent must still answer exactly at its last point, and elsewhere."""
+    import agents.qp.path_solver as path_solver
+    from agents.qp.homotopy import HomotopyError
+
+    rng = np.random.default_rng(14)
+    for agent in _agents("generic", 11, size=20):
+        lam = rng.normal(size=agent.rows.size)
+        agent.piece(lam)
+        far = lam + rng.normal(scale=8.0, size=lam.size)
+        # The first homotopy changes the set once and fails, every fallback fails.
+        real = path_solver.follow
+
+        def failing(*args, real=real, **kwargs):
+            real(*args, **{**kwargs, "max_changes": 1})
+            raise HomotopyError("injected after one change")
+
+        def no_start(self, kkt, g, budget=None):
+            raise HomotopyError("injected: no warm start")
+
+        monkeypatch.setattr(path_solver, "follow", failing)
+        monkeypatch.setattr(path_solver.PathSolver, "_from", no_start)
+        with pytest.raises(AgentError, match="injected"):
+            agent.piece(far)
+        monkeypatch.undo()
+        report = agent.primal(lam)  # no move: the point on the current set, solved again
+        _v, _g, x_ref = _local_dual(agent.subproblem, agent.rows, lam)
+        np.testing.assert_allclose(report.x, x_ref, atol=1e-6 * (1 + np.abs(x_ref).max()))
+        _assert_exact(agent.piece(lam), agent.subproblem, agent.rows, lam)
+        _assert_exact(agent.piece(far), agent.subproblem, agent.rows, far)

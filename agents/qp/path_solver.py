@@ -156,8 +156,18 @@ class PathSolver:
         self.stats.requests += 1
         t0 = time.process_time()
         proposals_s = self.stats.interior_point_s
+        start = self.state
+        # The homotopies change the factorization in place: a failed move must not leave
+        # the last point on another active set (the next move, or a report of the same
+        # point, would read it there).
+        saved = (start.kkt.active.copy(), start.kkt.upper.copy()) if start is not None \
+            else None
         try:
             changes = self._move(g)
+        except BaseException:
+            if start is not None and saved is not None and self.state is start:
+                self._restore(start, *saved)
+            raise
         finally:
             self.stats.homotopy_s += time.process_time() - t0 - (self.stats.interior_point_s
                                                                  - proposals_s)
