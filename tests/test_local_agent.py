@@ -711,3 +711,35 @@ def test_a_failed_move_leaves_the_agent_where_it_was(monkeypatch):
         np.testing.assert_allclose(report.x, x_ref, atol=1e-6 * (1 + np.abs(x_ref).max()))
         _assert_exact(agent.piece(lam), agent.subproblem, agent.rows, lam)
         _assert_exact(agent.piece(far), agent.subproblem, agent.rows, far)
+
+
+def test_a_failed_rewind_is_a_clear_error_and_the_next_piece_is_exact(monkeypatch):
+    """A rewind whose set no longer factorizes (after undoing some changes in place)
+    answers a solver error; the agent's next piece starts afresh and is exact."""
+    import agents.qp.kkt as kkt_module
+    import agents.qp.path_solver as path_solver
+    from agents.qp.local_qp import SingularActiveSetError
+
+    def singular(*args, **kwargs):
+        raise SingularActiveSetError("injected")
+
+    rng = np.random.default_rng(15)
+    checked = 0
+    for agent in _agents("generic", 12, size=20):
+        lam = rng.normal(size=agent.rows.size)
+        d = rng.normal(scale=4.0, size=lam.size)
+        agent.piece(lam)
+        trace = agent.trace(d, 1.0)
+        if trace.t.size < 3:
+            continue
+        monkeypatch.setattr(kkt_module.ActiveSetFactor, "join", singular)
+        monkeypatch.setattr(kkt_module.ActiveSetFactor, "leave", singular)
+        monkeypatch.setattr(path_solver, "ActiveSetFactor", singular)
+        with pytest.raises(AgentError, match="rewind") as err:
+            agent.piece(lam + 0.5 * trace.t[1] * d, commit=0.5 * trace.t[1])
+        assert err.value.kind == "solver"
+        monkeypatch.undo()
+        other = lam + rng.normal(scale=2.0, size=lam.size)
+        _assert_exact(agent.piece(other), agent.subproblem, agent.rows, other)
+        checked += 1
+    assert checked > 0

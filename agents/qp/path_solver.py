@@ -361,6 +361,12 @@ class PathSolver:
         t0 = time.process_time()
         try:
             self._rewind(segment, g)
+        except SingularActiveSetError as err:
+            # The undoing may have changed the factorization in place before it failed:
+            # no point is known optimal any more, the next move starts afresh.
+            self.g = None
+            raise AgentError(self.name, "solver", f"rewind to the chosen point failed: {err}") \
+                from None
         finally:
             self.stats.rewind_s += time.process_time() - t0
             self.stats.rewinds += 1
