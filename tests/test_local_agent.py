@@ -602,16 +602,22 @@ def test_a_commit_on_the_last_segment_is_exact(kind):
     assert checked > 0
 
 
+def _on_a_ray(seed: int, rng: np.random.Generator):
+    """Generic agents of 20 variables, each after a piece at a random ``lam`` and a ray
+    along a random ``d`` to ``t = 1``: ``(agent, lam, d, trace)``."""
+    for agent in _agents("generic", seed, size=20):
+        lam = rng.normal(size=agent.rows.size)
+        d = rng.normal(scale=4.0, size=lam.size)
+        agent.piece(lam)
+        yield agent, lam, d, agent.trace(d, 1.0)
+
+
 def test_a_commit_after_a_point_request_is_still_exact():
     """A point request between a ray and a commit on it moves the agent elsewhere: the
     commit is then void and the next answer is exact."""
     rng = np.random.default_rng(5)
     checked = 0
-    for agent in _agents("generic", 7, size=20):
-        lam = rng.normal(size=agent.rows.size)
-        d = rng.normal(scale=4.0, size=lam.size)
-        agent.piece(lam)
-        trace = agent.trace(d, 1.0)
+    for agent, lam, d, trace in _on_a_ray(7, rng):
         agent.point(lam + rng.normal(scale=3.0, size=lam.size))
         t_star = trace.t[-1] + 0.5 * (trace.t_reached - trace.t[-1])
         mid = lam + t_star * d
@@ -725,11 +731,7 @@ def test_a_failed_rewind_is_a_clear_error_and_the_next_piece_is_exact(monkeypatc
 
     rng = np.random.default_rng(15)
     checked = 0
-    for agent in _agents("generic", 12, size=20):
-        lam = rng.normal(size=agent.rows.size)
-        d = rng.normal(scale=4.0, size=lam.size)
-        agent.piece(lam)
-        trace = agent.trace(d, 1.0)
+    for agent, lam, d, trace in _on_a_ray(12, rng):
         if trace.t.size < 3:
             continue
         monkeypatch.setattr(kkt_module.ActiveSetFactor, "join", singular)
