@@ -289,7 +289,6 @@ class ActiveSetFactor:
         self.qp = qp
         self.max_borders = max_borders
         self.refactorizations = 0
-        self.inaccurate_solves = 0
         self._hdiag = qp.H.diagonal()
         self._rebase(np.asarray(active, dtype=np.int64), np.asarray(upper, dtype=bool))
 
@@ -585,7 +584,6 @@ class ActiveSetFactor:
             # Borders on a base of nearly dependent rows carry its conditioning into every
             # solve after those rows left (stationarity 1e-8 where a fresh factorization of
             # the same, well-conditioned set gives 1e-16): refactorize the current set.
-            self.inaccurate_solves += 1
             self._rebase(self.active, self.upper)
             x, mu = self._solve(g, h)
         return x, mu

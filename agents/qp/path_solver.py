@@ -164,7 +164,7 @@ class PathSolver:
             else None
         try:
             changes = self._move(g)
-        except BaseException:
+        except Exception:
             if start is not None and saved is not None and self.state is start:
                 self._restore(start, *saved)
             raise
