@@ -165,7 +165,7 @@ class PathSolver:
         try:
             changes = self._move(g)
         except Exception:
-            if start is not None and saved is not None and self.state is start:
+            if saved is not None and self.state is start:
                 self._restore(start, *saved)
             raise
         finally:
