@@ -146,14 +146,22 @@ def test_commit_puts_the_agent_on_the_chosen_segment():
         agent.piece(lam, commit=2.0)
 
 
+def _twins(kind: str, seed: int, rng: np.random.Generator):
+    """Pairs of identical agents of 20 variables with a random ``lam`` and ray ``d``, the
+    first of each pair after a piece at ``lam``: ``(first, second, lam, d)``."""
+    for first, second in zip(_agents(kind, seed, size=20), _agents(kind, seed, size=20),
+                             strict=True):
+        lam = rng.normal(size=first.rows.size)
+        d = rng.normal(scale=4.0, size=lam.size)
+        first.piece(lam)
+        yield first, second, lam, d
+
+
 @pytest.mark.parametrize("kind", DEGENERATE)
 def test_an_extended_trace_is_the_trace_in_one_go(kind):
     rng = np.random.default_rng(13)
     extended_kinks = 0
-    for one, parts in zip(_agents(kind, 4, size=20), _agents(kind, 4, size=20), strict=True):
-        lam = rng.normal(size=one.rows.size)
-        d = rng.normal(scale=4.0, size=lam.size)
-        one.piece(lam)
+    for one, parts, lam, d in _twins(kind, 4, rng):
         Q = parts.piece(lam).Q
         whole = one.trace(d, 1.0)
         trace = parts.trace(d, 1.0, max_changes=1)
@@ -579,10 +587,7 @@ def test_a_commit_on_the_last_segment_is_exact(kind):
     (independent solver)."""
     rng = np.random.default_rng(21)
     checked = 0
-    for probe, agent in zip(_agents(kind, 6, size=20), _agents(kind, 6, size=20), strict=True):
-        lam = rng.normal(size=agent.rows.size)
-        d = rng.normal(scale=4.0, size=lam.size)
-        probe.piece(lam)
+    for probe, agent, lam, d in _twins(kind, 6, rng):
         kinks = probe.trace(d, 1.0).t
         if kinks.size < 2:
             continue
@@ -632,11 +637,7 @@ def test_a_commit_after_a_failed_extension_is_still_exact(monkeypatch):
     next ray must follow the right active set."""
     rng = np.random.default_rng(8)
     checked = 0
-    for probe, agent in zip(_agents("generic", 9, size=20), _agents("generic", 9, size=20),
-                            strict=True):
-        lam = rng.normal(size=agent.rows.size)
-        d = rng.normal(scale=4.0, size=lam.size)
-        probe.piece(lam)
+    for probe, agent, lam, d in _twins("generic", 9, rng):
         kinks = probe.trace(d, 1.0).t
         if kinks.size < 3:
             continue
