@@ -10,6 +10,11 @@ from protocol.problem import CoupledProblem, as_dense
 
 # Kinds whose optimal x is unique (strictly convex locally): x is compared too.
 UNIQUE_X_KINDS = ("generic", "licq", "weakly_active", "redundant", "equality")
+# ProxQP's outer iterations for the x oracle: 40 random instances of every kind (6
+# subsystems of 12) converged within 20, and on some zero-Hessian instances ProxQP at
+# 1e-11 never converges, at about 0.1 s per outer iteration; past this budget PIQP and
+# Clarabel decide.
+_PROXSUITE_ITERATIONS = 50
 
 
 def oracle(problem: CoupledProblem, large: bool = False) -> SolveResult:
@@ -21,13 +26,15 @@ def oracle(problem: CoupledProblem, large: bool = False) -> SolveResult:
     although their objective is accurate to 1e-10. For large instances
     (``large=True``, thousands of variables) proxsuite is too slow at this
     tolerance, and PIQP is cross-checked against Clarabel instead. When the two
-    disagree on the status, a third solver decides by majority.
+    disagree on the status (also when proxsuite stops at its iteration budget
+    without a verdict), a third solver decides by majority.
     """
     if large:
         reference = solve_centralized(problem, solver="piqp", tol=1e-10)
         other = solve_centralized(problem, solver="clarabel", tol=1e-10)
     else:
-        reference = solve_centralized(problem, solver="proxsuite", tol=1e-11)
+        reference = solve_centralized(problem, solver="proxsuite", tol=1e-11,
+                                      max_iter=_PROXSUITE_ITERATIONS)
         other = solve_centralized(problem, solver="piqp", tol=1e-10)
     if other.status != reference.status:
         # A third solver decides: proxsuite at 1e-11 once called a feasible PSD instance

@@ -36,6 +36,8 @@ def _solve(problem):
 @example(subsystems=6, size=5, coupling=6, seed=2, kind="psd")
 # A row 1.5e-5 x <= 4.6e-7: PIQP's default certificate called the local set infeasible.
 @example(subsystems=5, size=5, coupling=8, seed=5, kind="mixed")
+# proxsuite at 1e-11 never converges here (minutes): PIQP and Clarabel decide.
+@example(subsystems=8, size=27, coupling=3, seed=405, kind="zero_hessian")
 def test_parametric_matches_centralized(subsystems, size, coupling, seed, kind):
     problem = random_problem(subsystems, size, coupling, seed=seed, kind=kind)
     reference = oracle(problem)
