@@ -11,7 +11,9 @@ settings.register_profile(
     max_examples=int(os.environ.get("PARACOORD_HYPOTHESIS_EXAMPLES", "60")),
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
-    derandomize=True,
+    # Fixed examples for CI; PARACOORD_HYPOTHESIS_DERANDOMIZE=0 draws new ones each run
+    # (with --hypothesis-seed to repeat one) for longer bug hunts.
+    derandomize=os.environ.get("PARACOORD_HYPOTHESIS_DERANDOMIZE", "1") != "0",
     print_blob=True,
     # Shrinking random QPs can take minutes; the failing example is printed unshrunk.
     phases=(Phase.explicit, Phase.reuse, Phase.generate),
