@@ -11,6 +11,8 @@ the coordinator accepts is solved to the independent optimum or refused clearly.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -50,7 +52,8 @@ from protocol.status import Heartbeat
 
 pytestmark = pytest.mark.timeout(900)
 
-FUZZ = settings(deadline=None, derandomize=True, database=None,
+FUZZ = settings(deadline=None, database=None,
+                derandomize=os.environ.get("PARACOORD_HYPOTHESIS_DERANDOMIZE", "1") != "0",
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 
 # The counts add up to 10,000 messages.
