@@ -43,13 +43,16 @@ def _stacked_rows(qp: LocalQP) -> np.ndarray:
     return np.vstack([np.eye(qp.n), qp.G.toarray()])
 
 
+def _kkt_matrix(qp: LocalQP, active: np.ndarray) -> np.ndarray:
+    CW = _stacked_rows(qp)[active]
+    w = active.size
+    return np.block([[qp.H.toarray(), CW.T], [CW, np.zeros((w, w))]])
+
+
 def _dense_projection(qp: LocalQP, active: np.ndarray, row: int) -> tuple[np.ndarray, np.ndarray]:
     """``p`` and stacked ``q`` with ``H p + C_W' q = c``, ``C_W p = 0`` (a dense solve)."""
-    C = _stacked_rows(qp)
-    CW = C[active]
-    w = active.size
-    K = np.block([[qp.H.toarray(), CW.T], [CW, np.zeros((w, w))]])
-    sol = np.linalg.solve(K, np.concatenate([C[row], np.zeros(w)]))
+    sol = np.linalg.solve(_kkt_matrix(qp, active),
+                          np.concatenate([_stacked_rows(qp)[row], np.zeros(active.size)]))
     q = np.zeros(qp.n_rows)
     q[active] = sol[qp.n :]
     return sol[: qp.n], q
@@ -57,13 +60,9 @@ def _dense_projection(qp: LocalQP, active: np.ndarray, row: int) -> tuple[np.nda
 
 def _dense_dual_hessian(qp: LocalQP, active: np.ndarray) -> np.ndarray:
     """``-M P M'`` of the active set (``P M'`` from one dense KKT solve per coupling row)."""
-    C = _stacked_rows(qp)
-    CW = C[active]
-    w = active.size
-    K = np.block([[qp.H.toarray(), CW.T], [CW, np.zeros((w, w))]])
     M = qp.M.toarray()
-    rhs = np.vstack([M.T, np.zeros((w, M.shape[0]))])
-    return -M @ np.linalg.solve(K, rhs)[: qp.n]
+    rhs = np.vstack([M.T, np.zeros((active.size, M.shape[0]))])
+    return -M @ np.linalg.solve(_kkt_matrix(qp, active), rhs)[: qp.n]
 
 
 def _independent(qp: LocalQP, active: np.ndarray, row: int) -> bool:
@@ -74,13 +73,29 @@ def _independent(qp: LocalQP, active: np.ndarray, row: int) -> bool:
 
 def _check_projection(kkt: ActiveSetFactor, qp: LocalQP, row: int) -> None:
     proj = kkt.projection_full(row)
+    C = _stacked_rows(qp)
+    c = C[row]
+    # The factor's own answer solves the system (its backward error): within the relative
+    # residual at which the factor's solves refactorize; 24,000 projections of 600 examples
+    # reached 4.1e-11, 99.9 % of them below 5e-14.
+    inactive = np.setdiff1d(np.arange(qp.n_rows), kkt.active)
+    assert not np.any(proj.q[inactive])
+    stationarity = qp.H @ proj.p + C.T @ proj.q - c
+    size = 1.0 + np.max(np.abs(proj.p)) + np.max(np.abs(proj.q))
+    assert np.max(np.abs(stationarity)) <= 1e-9 * size
+    assert np.max(np.abs(C[kkt.active] @ proj.p), initial=0.0) <= 1e-9 * size
+    # Against the dense solve: to 1e-9, or to rounding times the condition number on a
+    # nearly dependent set (the rows' independence test admits singular values to 1e-8,
+    # and a system of condition 2e10 moved q by 2e-9 between two exact solves).
+    assert proj.cpc == pytest.approx(float(c @ proj.p), rel=1e-11, abs=1e-11 * size)
+    np.testing.assert_allclose(proj.Mp, qp.M @ proj.p, atol=1e-11 * size, rtol=0)
     p, q = _dense_projection(qp, kkt.active, row)
-    scale = 1.0 + np.max(np.abs(p))
-    np.testing.assert_allclose(proj.p, p, atol=1e-9 * scale, rtol=0)
-    np.testing.assert_allclose(proj.q, q, atol=1e-9 * (1.0 + np.max(np.abs(q))), rtol=0)
-    c = _stacked_rows(qp)[row]
-    assert proj.cpc == pytest.approx(float(c @ p), rel=1e-9, abs=1e-12)
-    np.testing.assert_allclose(proj.Mp, qp.M @ p, atol=1e-9 * scale, rtol=0)
+    errors = (np.max(np.abs(proj.p - p)) / (1.0 + np.max(np.abs(p))),
+              np.max(np.abs(proj.q - q)) / (1.0 + np.max(np.abs(q))))
+    tol = 1e-9
+    if max(errors) > tol:
+        tol = max(tol, 1e-15 * np.linalg.cond(_kkt_matrix(qp, kkt.active)))
+    assert max(errors) <= tol, (errors, tol)
 
 
 @given(seed=st.integers(0, 2**32 - 1), n=st.sampled_from([24, 90, 200]),
@@ -88,6 +103,8 @@ def _check_projection(kkt: ActiveSetFactor, qp: LocalQP, row: int) -> None:
 # The first set holds nearly dependent rows (smallest singular value 1.6e-5); once they
 # left, solves on borders over that base had stationarity 1e-8 instead of 1e-16.
 @example(seed=4661031, n=90, max_borders=24)
+# A set of condition 2.2e10 after a leave: two exact projections' q 2.3e-9 apart.
+@example(seed=476157, n=200, max_borders=3)
 def test_projections_and_solves_follow_every_change_of_the_active_set(
         seed: int, n: int, max_borders: int) -> None:
     # n = 24: the dense base; n = 90: the banded base (its KKT system above 64 unknowns);
