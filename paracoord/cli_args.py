@@ -60,7 +60,7 @@ def positive_float(text: str) -> float:
 def int_list(text: str) -> list[int]:
     """argparse type: positive integers separated by commas (``10,50,200``)."""
     try:
-        values = [int(v) for v in text.split(",") if v.strip()]
+        values = [int(v) for v in text.split(",")]
     except ValueError as err:
         raise argparse.ArgumentTypeError(f"expected integers separated by commas: {text}") from err
     if not values or min(values) < 1:

@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from coordinator.result import SolveResult
-from paracoord.cli_args import port_number, positive_float, positive_int
+from paracoord.cli_args import nonnegative_int, port_number, positive_float, positive_int
 from protocol.problem import CoupledProblem
 
 __all__ = [
@@ -95,13 +95,17 @@ def register_family(family: Family) -> None:
 
 
 def _random_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--subsystems", "-s", type=int, default=4, help="Subproblems (default 4).")
-    parser.add_argument("--size", type=int, default=10, help="Variables per subproblem "
+    from plants.random_qp import KINDS
+
+    parser.add_argument("--subsystems", "-s", type=positive_int, default=4,
+                        help="Subproblems (default 4).")
+    parser.add_argument("--size", type=positive_int, default=10, help="Variables per subproblem "
                         "(default 10).")
-    parser.add_argument("--coupling", type=int, default=None,
+    parser.add_argument("--coupling", type=nonnegative_int, default=None,
                         help="Coupling rows (default: 2 per subproblem).")
     parser.add_argument("--seed", type=int, default=0, help="Seed (default 0).")
-    parser.add_argument("--kind", default="generic", help="Generator kind (default generic).")
+    parser.add_argument("--kind", default="generic", choices=KINDS,
+                        help="Generator kind (default generic).")
 
 
 def _random_build(args: argparse.Namespace) -> CoupledProblem:

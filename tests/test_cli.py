@@ -132,11 +132,13 @@ def test_help_lists_every_command(prefix):
         assert "usage: paracoord" in _help(*prefix, name), (prefix, name)
 
 
-#: Numeric flags whose bad values must stop the command before it starts anything: each
-#: was accepted before (``launch --port 99999`` hung until its deadline, ``bench bus
+#: Flags whose bad values must stop the command before it starts anything: each was
+#: accepted before (``launch --port 99999`` hung until its deadline, ``bench bus
 #: --agents 0`` ran, ``solve --tol nan`` ran ADMM to its round limit, ``launch water
-#: --groups 0`` took the default). The flags that their commands check with a message
-#: of their own (``launch --agents``, ``uav simulate --duration``, ...) are tested there.
+#: --groups 0`` took the default, ``bench random --kind nope`` was an internal error,
+#: ``--subsystems 10,,5`` dropped the empty item). The flags that their commands check
+#: with a message of their own (``launch --agents``, ``uav simulate --duration``, ...)
+#: are tested there.
 BAD_NUMBERS = [
     (["solve", "p.json", "--tol", "nan"], "--tol"),
     (["solve", "p.json", "--tol", "-1"], "--tol"),
@@ -147,6 +149,11 @@ BAD_NUMBERS = [
     (["bench", "water", "--workers", "0"], "--workers"),
     (["bench", "water", "--tol", "0"], "--tol"),
     (["bench", "random", "--tol", "0"], "--tol"),
+    (["bench", "random", "--kind", "nope"], "--kind"),
+    (["bench", "random", "--subsystems", "10,,5"], "--subsystems"),
+    (["launch", "random", "--kind", "nope"], "--kind"),
+    (["launch", "random", "--subsystems", "0"], "--subsystems"),
+    (["launch", "random", "--coupling", "-1"], "--coupling"),
     (["launch", "random", "--port", "99999"], "--port"),
     (["launch", "random", "--ids-per-agent", "0"], "--ids-per-agent"),
     (["launch", "random", "--timeout", "-5"], "--timeout"),
