@@ -103,7 +103,7 @@ def _random_arguments(parser: argparse.ArgumentParser) -> None:
                         "(default 10).")
     parser.add_argument("--coupling", type=nonnegative_int, default=None,
                         help="Coupling rows (default: 2 per subproblem).")
-    parser.add_argument("--seed", type=int, default=0, help="Seed (default 0).")
+    parser.add_argument("--seed", type=nonnegative_int, default=0, help="Seed (default 0).")
     parser.add_argument("--kind", default="generic", choices=KINDS,
                         help="Generator kind (default generic).")
 
@@ -136,11 +136,12 @@ def _water_arguments(parser: argparse.ArgumentParser) -> None:
                         ".inp; overrides --network.")
     parser.add_argument("--scale", type=positive_int, default=1,
                         help="Copies of the Barcelona-size network (default 1).")
-    parser.add_argument("--horizon", type=int, default=24, help="MPC horizon in hours "
+    parser.add_argument("--horizon", type=positive_int, default=24, help="MPC horizon in hours "
                         "(default 24).")
     parser.add_argument("--groups", type=positive_int, default=None,
                         help="Local MPC agents (tank groups; default: one per agent process).")
-    parser.add_argument("--seed", type=int, default=0, help="Network generator seed.")
+    parser.add_argument("--seed", type=nonnegative_int, default=0,
+                        help="Network generator seed.")
 
 
 def _water_build(args: argparse.Namespace) -> CoupledProblem:

@@ -136,7 +136,8 @@ def test_help_lists_every_command(prefix):
 #: accepted before (``launch --port 99999`` hung until its deadline, ``bench bus
 #: --agents 0`` ran, ``solve --tol nan`` ran ADMM to its round limit, ``launch water
 #: --groups 0`` took the default, ``bench random --kind nope`` was an internal error,
-#: ``--subsystems 10,,5`` dropped the empty item). The flags that their commands check
+#: ``--subsystems 10,,5`` dropped the empty item, ``--seed -1`` was an internal error,
+#: ``security init --days 0`` wrote expired certificates). The flags that their commands check
 #: with a message of their own (``launch --agents``, ``uav simulate --duration``, ...)
 #: are tested there.
 BAD_NUMBERS = [
@@ -154,6 +155,16 @@ BAD_NUMBERS = [
     (["launch", "random", "--kind", "nope"], "--kind"),
     (["launch", "random", "--subsystems", "0"], "--subsystems"),
     (["launch", "random", "--coupling", "-1"], "--coupling"),
+    (["launch", "random", "--seed", "-1"], "--seed"),
+    (["launch", "water", "--horizon", "0"], "--horizon"),
+    (["bench", "random", "--seed", "-1"], "--seed"),
+    (["bench", "bus", "--seed", "-1"], "--seed"),
+    (["bench", "water", "--seed", "-1"], "--seed"),
+    (["nodes", "demo", "--duration", "nan"], "--duration"),
+    (["nodes", "demo", "--seed", "-1"], "--seed"),
+    (["nodes", "demo", "--bus", "--kill", "a@nan"], "--kill"),
+    (["nodes", "demo", "--bus", "--kill", "@3"], "--kill"),
+    (["security", "init", "d", "-d", "x", "--days", "0"], "--days"),
     (["launch", "random", "--port", "99999"], "--port"),
     (["launch", "random", "--ids-per-agent", "0"], "--ids-per-agent"),
     (["launch", "random", "--timeout", "-5"], "--timeout"),

@@ -181,11 +181,19 @@ def test_init_writes_configs_zenoh_accepts_and_secrets_private(tmp_path):
     assert password not in (out / "router" / "zenoh.json5").read_text()
 
 
+def test_certificates_of_no_validity_are_refused():
+    # The CLI's parser refuses --days 0 first; the library checks its own callers.
+    with pytest.raises(sec.SecurityError, match="validity must be positive"):
+        sec.generate_ca("ca", days=0)
+    ca_cert, ca_key = sec.generate_ca("ca")
+    with pytest.raises(sec.SecurityError, match="validity must be positive"):
+        sec.issue_certificate(ca_cert, ca_key, "agent", days=-1)
+
+
 @pytest.mark.parametrize("argv, word", [
     (["--deployment", "a/b"], "deployment"),
     (["--deployment", "p", "--roles", "agent:a0,agent:a0"], "twice"),
     (["--deployment", "p", "--connect", "nohostport:x"], "--connect"),
-    (["--deployment", "p", "--tls", "--days", "0"], "validity"),
 ])
 def test_init_bad_input_is_one_line_exit_2(tmp_path, capsys, argv, word):
     from paracoord.commands.security import main

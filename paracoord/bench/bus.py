@@ -64,7 +64,7 @@ def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Variables per subproblem (default 300: Barcelona-like size).")
     parser.add_argument("--coupling", type=nonnegative_int, default=200,
                         help="Coupling rows (default 200).")
-    parser.add_argument("--seed", type=int, default=0, help="Seed (default 0).")
+    parser.add_argument("--seed", type=nonnegative_int, default=0, help="Seed (default 0).")
     parser.add_argument("--network", choices=("random", "dwn3", "medium", "barcelona"),
                         default="random",
                         help="End-to-end problem: random (default) or a water-network MPC QP "

@@ -226,7 +226,7 @@ def _cmd_bench_random(args: Any) -> int:
 
 def register_bench(bench_subparsers: Any) -> None:
     """Add ``random`` under ``paracoord bench``."""
-    from paracoord.cli_args import int_list, positive_float, positive_int
+    from paracoord.cli_args import int_list, nonnegative_int, positive_float, positive_int
     from plants.random_qp import KINDS
 
     b = bench_subparsers.add_parser("random", help="all methods on seeded random decomposable QPs")
@@ -235,7 +235,7 @@ def register_bench(bench_subparsers: Any) -> None:
     b.add_argument("--size", type=positive_int, default=20, help="variables per subsystem")
     b.add_argument("--coupling", type=positive_int, default=None,
                    help="coupling rows (default: the subsystem count)")
-    b.add_argument("--seed", type=int, default=1)
+    b.add_argument("--seed", type=nonnegative_int, default=1)
     b.add_argument("--kind", default="generic", choices=KINDS, help="random family")
     b.add_argument("--methods", default=",".join(BENCH_METHODS))
     b.add_argument("--tol", type=positive_float, default=1e-6)

@@ -50,7 +50,7 @@ from coordinator.parametric import ParametricSettings, solve_parametric
 from coordinator.result import SolveResult
 from coordinator.transport import AgentTransport, InProcessTransport, ProcessPoolTransport
 from paracoord.bench.random_qp import machine_description
-from paracoord.cli_args import int_list, positive_float, positive_int
+from paracoord.cli_args import int_list, nonnegative_int, positive_float, positive_int
 from plants.water import (
     MpcLayout,
     MpcWeights,
@@ -811,7 +811,7 @@ def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
     b.add_argument("--workers", type=positive_int, default=2,
                    help="worker processes of the parallel runs (1: skip them)")
     b.add_argument("--methods", default=",".join(METHODS))
-    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--seed", type=nonnegative_int, default=0)
     b.add_argument("--tol", type=positive_float, default=1e-6, help="ADMM tolerance")
     b.add_argument("--max-iterations", type=positive_int, default=2000,
                    help="round limit of parametric and L-BFGS")

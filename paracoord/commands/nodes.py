@@ -4,11 +4,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from typing import Any
 
-from paracoord.cli_args import EXIT_FAILED, EXIT_OK, EXIT_USAGE, positive_float
+from paracoord.cli_args import (
+    EXIT_FAILED,
+    EXIT_OK,
+    EXIT_USAGE,
+    nonnegative_int,
+    positive_float,
+)
 from protocol import keys
 
 __all__ = ["register"]
@@ -78,9 +85,10 @@ def _list(args: argparse.Namespace) -> int:
 def _kill_spec(text: str) -> tuple[str, float]:
     name, sep, at = text.partition("@")
     try:
-        if not sep:
+        seconds = float(at)
+        if not sep or not name or not (math.isfinite(seconds) and seconds >= 0):
             raise ValueError
-        return name, float(at)
+        return name, seconds
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected NAME@SECONDS, got {text!r}") from None
 
@@ -90,9 +98,6 @@ def _demo(args: argparse.Namespace) -> int:
     from paracoord.nodes_demo import run_lockstep_demo, run_process_demo
 
     duration = args.duration if args.duration is not None else (8.0 if args.bus else 30.0)
-    if duration <= 0:
-        print("paracoord nodes demo: error: --duration must be positive", file=sys.stderr)
-        return EXIT_USAGE
     if not args.bus:
         if args.kill:
             print("paracoord nodes demo: error: --kill needs --bus", file=sys.stderr)
@@ -171,9 +176,9 @@ def register(subparsers: Any) -> None:
                        "processes over Zenoh with --bus.")
     p.add_argument("--bus", action="store_true",
                    help="One process per node over Zenoh in wall time (default: lock-step).")
-    p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
+    p.add_argument("--duration", type=positive_float, default=None, metavar="SECONDS",
                    help="Simulated (default 30) or wall (default 8) seconds.")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=nonnegative_int, default=0)
     p.add_argument("--kill", type=_kill_spec, default=None, metavar="NAME@SECONDS",
                    help="With --bus: SIGKILL node NAME after SECONDS.")
     p.add_argument("--json", action="store_true")

@@ -33,7 +33,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from paracoord.cli_args import port_number, positive_float
+from paracoord.cli_args import port_number, positive_float, positive_int
 from protocol.bus.security import Bundle, SecurityError, build_bundle, parse_roles
 
 __all__ = ["main", "register", "write_bundle"]
@@ -165,7 +165,8 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--path-prefix", default=None, metavar="PATH",
                    help="Where DIR is seen by the processes, e.g. /etc/paracoord/security in "
                    "containers (default: DIR's absolute path).")
-    p.add_argument("--days", type=int, default=365, help="Certificate validity (default 365).")
+    p.add_argument("--days", type=positive_int, default=365,
+                   help="Certificate validity (default 365).")
     p.add_argument("--force", action="store_true", help="Replace an existing bundle in DIR.")
     p.add_argument("--json", action="store_true", help="Print the manifest as JSON.")
     p.set_defaults(func=_init)
