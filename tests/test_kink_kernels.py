@@ -1,11 +1,11 @@
 """The compiled kinks of sparse local QPs against the numpy ones and an independent solver.
 
-Problems above :data:`~agents.qp.local_qp.DENSE_OPERATORS` variables follow their
-homotopies with the kernels of :mod:`agents.qp.kink_kernels`; smaller ones with numpy.
-Here the ratio test of each is asked the same questions (the same events, bit for
-bit), whole rays are traced both ways on the same agent (the same kinks and pieces),
-and coordinated solves of degenerate families at sizes that take the compiled path
-are checked against the independent oracle."""
+Problems above :data:`~agents.qp.local_qp.DENSE_OPERATORS` variables (all, by default)
+follow their homotopies with the kernels of :mod:`agents.qp.kink_kernels`; the numpy
+kinks are their reference. Here the ratio test of each is asked the same questions (the
+same events, bit for bit), whole rays are traced both ways on the same agent (the same
+kinks and pieces), and coordinated solves of degenerate families at sizes that take the
+compiled path are checked against the independent oracle."""
 
 from __future__ import annotations
 

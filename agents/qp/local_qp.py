@@ -11,8 +11,12 @@ import scipy.sparse as sp
 
 __all__ = ["DENSE_OPERATORS", "LocalQP", "SingularActiveSetError"]
 
-#: Problems with at most this many variables keep dense copies of their operators.
-DENSE_OPERATORS = 150
+#: Problems with at most this many variables keep dense copies of their operators and
+#: take the numpy kinks, the reference the tests check the compiled ones against. None
+#: does by default: the compiled kinks on sparse operators took 0.69-0.94 of the numpy
+#: kinks' time on dense operators at every size measured (random QPs of 4 to 140
+#: variables per agent, the same rounds), where this bound was 150 before.
+DENSE_OPERATORS = 0
 
 
 class SingularActiveSetError(Exception):
@@ -57,8 +61,9 @@ class LocalQP:
         if A.shape[1] != n:
             A = sp.csr_matrix((0, n))
         self.n = n
-        #: Small problems keep dense operators and the numpy kinks; larger ones are sparse,
-        #: with the compiled kinks of :mod:`agents.qp.kink_kernels`.
+        #: Problems up to DENSE_OPERATORS variables keep dense operators and the numpy
+        #: kinks; the others are sparse, with the compiled kinks of
+        #: :mod:`agents.qp.kink_kernels`.
         self.dense = n <= DENSE_OPERATORS
         self.p, self.m = Aeq.shape[0], A.shape[0]
         self.G = sp.vstack([Aeq, A], format="csr") if self.p + self.m else sp.csr_matrix((0, n))
@@ -83,8 +88,8 @@ class LocalQP:
         self.M = sp.csr_matrix(M, dtype=float)
         self.MT = self.M.T.tocsr()
         self.set_hessian(H)
-        # Operators of the hot paths: dense for small problems, where the overhead of a
-        # sparse product (about 10 us) is many times its work.
+        # Operators of the numpy kinks' hot paths: dense, where the overhead of a sparse
+        # product (about 10 us) is many times its work.
         dense = self.dense
         self.Gm = self.G.toarray() if dense else self.G
         self.GTm = self.GT.toarray() if dense else self.GT
