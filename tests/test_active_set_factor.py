@@ -84,17 +84,23 @@ def _check_projection(kkt: ActiveSetFactor, qp: LocalQP, row: int) -> None:
     size = 1.0 + np.max(np.abs(proj.p)) + np.max(np.abs(proj.q))
     assert np.max(np.abs(stationarity)) <= 1e-9 * size
     assert np.max(np.abs(C[kkt.active] @ proj.p), initial=0.0) <= 1e-9 * size
-    # Against the dense solve: to 1e-9, or to rounding times the condition number on a
-    # nearly dependent set (the rows' independence test admits singular values to 1e-8,
-    # and a system of condition 2e10 moved q by 2e-9 between two exact solves).
     assert proj.cpc == pytest.approx(float(c @ proj.p), rel=1e-11, abs=1e-11 * size)
     np.testing.assert_allclose(proj.Mp, qp.M @ proj.p, atol=1e-11 * size, rtol=0)
-    p, q = _dense_projection(qp, kkt.active, row)
-    errors = (np.max(np.abs(proj.p - p)) / (1.0 + np.max(np.abs(p))),
-              np.max(np.abs(proj.q - q)) / (1.0 + np.max(np.abs(q))))
+    _assert_near_dense(qp, kkt.active, (proj.p, proj.q), _dense_projection(qp, kkt.active, row))
+
+
+def _assert_near_dense(qp: LocalQP, active: np.ndarray, actual: tuple[np.ndarray, ...],
+                       dense: tuple[np.ndarray, ...]) -> None:
+    """Each array within 1e-9 of the dense solve's (scaled by its size), or within rounding
+    times the KKT system's condition number on a nearly dependent set: the rows'
+    independence test admits singular values down to 1e-8, and on systems of condition
+    2e10 and 7e11 two exact solves differed by 2e-9 (a projection's q) and 1.3e-7 (a
+    dual Hessian), the factor's answer as near to a refined solve as the dense one."""
+    errors = [float(np.max(np.abs(a - d), initial=0.0)) / (1.0 + float(np.max(np.abs(d))))
+              for a, d in zip(actual, dense, strict=True)]
     tol = 1e-9
     if max(errors) > tol:
-        tol = max(tol, 1e-15 * np.linalg.cond(_kkt_matrix(qp, kkt.active)))
+        tol = max(tol, 1e-15 * float(np.linalg.cond(_kkt_matrix(qp, active))))
     assert max(errors) <= tol, (errors, tol)
 
 
@@ -105,6 +111,8 @@ def _check_projection(kkt: ActiveSetFactor, qp: LocalQP, row: int) -> None:
 @example(seed=4661031, n=90, max_borders=24)
 # A set of condition 2.2e10 after a leave: two exact projections' q 2.3e-9 apart.
 @example(seed=476157, n=200, max_borders=3)
+# A first set of condition 6.9e11: the dense and the factor's dual Hessians 1.3e-7 apart.
+@example(seed=29737, n=90, max_borders=24)
 def test_projections_and_solves_follow_every_change_of_the_active_set(
         seed: int, n: int, max_borders: int) -> None:
     # n = 24: the dense base; n = 90: the banded base (its KKT system above 64 unknowns);
@@ -119,8 +127,9 @@ def test_projections_and_solves_follow_every_change_of_the_active_set(
             active = np.sort(np.append(active, row))
     upper = rng.random(active.size) < 0.5
     kkt = ActiveSetFactor(qp, active, upper, max_borders=max_borders)
-    Q = _dense_dual_hessian(qp, kkt.active)  # no borders yet: from the base itself
-    np.testing.assert_allclose(kkt.dual_hessian(), Q, atol=1e-9 * (1.0 + np.abs(Q).max()))
+    # No borders yet: from the base itself.
+    _assert_near_dense(qp, kkt.active, (kkt.dual_hessian(),),
+                       (_dense_dual_hessian(qp, kkt.active),))
     left: list[int] = []
     base_leaves = 0
     for _ in range(40):
@@ -152,6 +161,6 @@ def test_projections_and_solves_follow_every_change_of_the_active_set(
         inactive_rows = np.setdiff1d(np.arange(qp.n_rows), kkt.active)
         assert not np.any(mu[inactive_rows])
         # The piece's Hessian: from the base factorization when there are no borders.
-        Q = _dense_dual_hessian(qp, kkt.active)
-        np.testing.assert_allclose(kkt.dual_hessian(), Q, atol=1e-9 * (1.0 + np.abs(Q).max()))
+        _assert_near_dense(qp, kkt.active, (kkt.dual_hessian(),),
+                           (_dense_dual_hessian(qp, kkt.active),))
     assert base_leaves  # rows of the base factorization left (the solves known without one)
