@@ -8,6 +8,7 @@ import math
 import os
 import sys
 from collections.abc import Callable
+from pathlib import Path
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -66,6 +67,33 @@ def int_list(text: str) -> list[int]:
     if not values or min(values) < 1:
         raise argparse.ArgumentTypeError(f"expected positive integers: {text}")
     return values
+
+
+def plot_directory(text: str) -> str:
+    """argparse type: a directory for figures, made (with its parents) if missing and
+    checked writable before the run whose figures it receives starts."""
+    path = Path(text)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise argparse.ArgumentTypeError(
+            f"cannot make the directory {text!r}: {err.strerror or err}") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise argparse.ArgumentTypeError(f"the directory {text!r} is not writable")
+    return text
+
+
+def node_at_time(text: str) -> tuple[str, float]:
+    """argparse type: ``NAME@SECONDS``, a node's name and a finite time of at least 0."""
+    name, sep, at = text.partition("@")
+    try:
+        seconds = float(at)
+    except ValueError:
+        seconds = math.nan
+    if not sep or not name or not (math.isfinite(seconds) and seconds >= 0):
+        raise argparse.ArgumentTypeError(
+            f"expected NAME@SECONDS with a time of at least 0, got {text!r}")
+    return name, seconds
 
 
 def report_error(args: argparse.Namespace, message: str, code: int,

@@ -106,7 +106,10 @@ def run_node_process(args: argparse.Namespace) -> int:
     setup_logging(args.log_level)
     runtime = ProcessRuntime(args.parent_pid).install()
     try:
-        params = json.loads(args.params)
+        try:
+            params = json.loads(args.params)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"--params: not valid JSON: {err}") from None
         if not isinstance(params, dict):
             raise ValueError("--params must be a JSON object")
         keys.check_name(args.deployment, "deployment")

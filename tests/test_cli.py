@@ -137,7 +137,10 @@ def test_help_lists_every_command(prefix):
 #: --agents 0`` ran, ``solve --tol nan`` ran ADMM to its round limit, ``launch water
 #: --groups 0`` took the default, ``bench random --kind nope`` was an internal error,
 #: ``--subsystems 10,,5`` dropped the empty item, ``--seed -1`` was an internal error,
-#: ``security init --days 0`` wrote expired certificates). The flags that their commands check
+#: ``security init --days 0`` wrote expired certificates, ``hier simulate --bus --kill
+#: himpc@nan`` ran and then failed with an internal error, ``uav simulate --bus --kill
+#: plan-leader@nan`` ran without the kill, ``--plots`` into a directory that cannot be
+#: made ran the whole benchmark or scenario and then failed). The flags that their commands check
 #: with a message of their own (``launch --agents``, ``uav simulate --duration``, ...)
 #: are tested there.
 BAD_NUMBERS = [
@@ -164,6 +167,14 @@ BAD_NUMBERS = [
     (["nodes", "demo", "--seed", "-1"], "--seed"),
     (["nodes", "demo", "--bus", "--kill", "a@nan"], "--kill"),
     (["nodes", "demo", "--bus", "--kill", "@3"], "--kill"),
+    (["hier", "simulate", "--controller", "himpc", "--bus", "--kill", "himpc@nan"], "--kill"),
+    (["hier", "simulate", "--controller", "hinone", "--bus", "--kill", "x"], "--kill"),
+    (["uav", "simulate", "--bus", "--kill", "plan-leader@-1"], "--kill"),
+    (["uav", "simulate", "--stop", "plan-leader@inf"], "--stop"),
+    (["uav", "simulate", "--plots", "/proc/paracoord-plots"], "--plots"),
+    (["hier", "simulate", "--controller", "himpc", "--plots", "/proc/paracoord-plots"],
+     "--plots"),
+    (["bench", "water", "--plots", "/proc/paracoord-plots"], "--plots"),
     (["security", "init", "d", "-d", "x", "--days", "0"], "--days"),
     (["launch", "random", "--port", "99999"], "--port"),
     (["launch", "random", "--ids-per-agent", "0"], "--ids-per-agent"),
@@ -196,6 +207,22 @@ def test_positive_numbers_are_accepted(text):
     from paracoord.cli_args import positive_float
 
     assert positive_float(text) == float(text)
+
+
+@pytest.mark.parametrize(("params", "needle"), [("{bad", "--params: not valid JSON"),
+                                                 ("[1]", "--params must be a JSON object")])
+def test_node_params_that_are_no_json_object_are_one_clear_line(params, needle):
+    out = _run("node", "runtime.examples:make_node", "--params", params)
+    err = out.stderr.strip()
+    assert out.returncode == 2
+    assert err.startswith(f"paracoord node: error: {needle}") and "\n" not in err, err
+
+
+def test_a_plot_directory_is_made_with_its_parents(tmp_path):
+    from paracoord.cli_args import plot_directory
+
+    target = tmp_path / "a" / "b"
+    assert plot_directory(str(target)) == str(target) and target.is_dir()
 
 
 def test_number_types_draw_their_lines():

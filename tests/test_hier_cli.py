@@ -68,7 +68,6 @@ def test_simulate_json_out_file_and_plots(tmp_path, capsys):
         (["simulate", "--controller", "himpc", "--out", "x.txt"], "--out"),
         (["simulate", "--controller", "hinone,hiqp", "--bus"], "exactly one controller"),
         (["simulate", "--controller", "hinone", "--kill", "hinone@3"], "--bus runs only"),
-        (["simulate", "--controller", "hinone", "--bus", "--kill", "x"], "--kill"),
         (["table", "--section", "3", "--sets", "augmented"], "--section 2 only"),
         (["simulate", "--controller", "hinone", "--gain", "report-negated"], "not Schur"),
         (["formulations", "--only", "nope"], "--only"),

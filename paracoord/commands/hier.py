@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from paracoord.cli_args import EXIT_OK, guarded, print_usage
+from paracoord.cli_args import EXIT_OK, guarded, node_at_time, plot_directory, print_usage
 
 __all__ = ["main", "register"]
 
@@ -375,16 +375,6 @@ def _formulations(args: argparse.Namespace) -> int:
     return run(args)
 
 
-def _kill_spec(text: str) -> tuple[str, float]:
-    name, sep, at = text.partition("@")
-    try:
-        if not sep or not name:
-            raise ValueError
-        return name, float(at)
-    except ValueError:
-        raise UsageError(f"--kill: expected NAME@SECONDS (scenario time), got {text!r}") from None
-
-
 def _simulate_bus(args: argparse.Namespace, controllers: list[str], setup: Any,
                   scenario_name: str) -> int:
     from paracoord.commands.hier_bus import bus_violations, run_bus
@@ -393,7 +383,7 @@ def _simulate_bus(args: argparse.Namespace, controllers: list[str], setup: Any,
         raise UsageError("--bus: give exactly one controller")
     if not args.speed > 0:
         raise UsageError(f"--speed: must be positive, got {args.speed:g}")
-    kill = _kill_spec(args.kill) if args.kill else None
+    kill = args.kill
     c = controllers[0]
     run = run_bus(c, setup, scale=1.0 / args.speed, t_end=args.t_end, kill=kill,
                   gain=args.gain, topology=args.topology)
@@ -504,7 +494,8 @@ def _add_common(p: argparse.ArgumentParser) -> None:
                    help="dK_y of section 2: the printed 0 in row 8 read as 1 (default) or "
                         "as printed")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR")
+    p.add_argument("--plots", metavar="DIR", type=plot_directory,
+                   help="write PNG figures into DIR")
 
 
 def register(subparsers: Any) -> None:
@@ -541,7 +532,7 @@ def register(subparsers: Any) -> None:
                         "lock-step run")
     s.add_argument("--speed", type=float, default=5.0,
                    help="--bus: simulated seconds per wall second (default 5)")
-    s.add_argument("--kill", metavar="NAME@SECONDS",
+    s.add_argument("--kill", metavar="NAME@SECONDS", type=node_at_time,
                    help="--bus: SIGKILL upper node NAME at that scenario time")
     _add_common(s)
     s.set_defaults(func=guarded(_simulate, "paracoord hier"))

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 from typing import Any
@@ -13,6 +12,7 @@ from paracoord.cli_args import (
     EXIT_FAILED,
     EXIT_OK,
     EXIT_USAGE,
+    node_at_time,
     nonnegative_int,
     positive_float,
 )
@@ -80,17 +80,6 @@ def _list(args: argparse.Namespace) -> int:
                   f"{r['timing_faults'] if r['timing_faults'] is not None else '-':>7} {age:>10}  "
                   f"{','.join(r['stale_inputs']) or '-'}")
     return EXIT_OK
-
-
-def _kill_spec(text: str) -> tuple[str, float]:
-    name, sep, at = text.partition("@")
-    try:
-        seconds = float(at)
-        if not sep or not name or not (math.isfinite(seconds) and seconds >= 0):
-            raise ValueError
-        return name, seconds
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected NAME@SECONDS, got {text!r}") from None
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -179,7 +168,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--duration", type=positive_float, default=None, metavar="SECONDS",
                    help="Simulated (default 30) or wall (default 8) seconds.")
     p.add_argument("--seed", type=nonnegative_int, default=0)
-    p.add_argument("--kill", type=_kill_spec, default=None, metavar="NAME@SECONDS",
+    p.add_argument("--kill", type=node_at_time, default=None, metavar="NAME@SECONDS",
                    help="With --bus: SIGKILL node NAME after SECONDS.")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=guard("nodes demo", _demo))

@@ -18,11 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from paracoord.cli_args import (
-    EXIT_OK,
-    guarded,
-    print_usage,
-)
+from paracoord.cli_args import EXIT_OK, guarded, node_at_time, plot_directory, print_usage
 
 __all__ = ["register", "run_report"]
 
@@ -84,15 +80,8 @@ def _simulate(args: argparse.Namespace) -> int:
 
         if not (math.isfinite(args.speed) and args.speed > 0):
             raise ValueError(f"--speed: must be positive, got {args.speed}")
-        kill = None
-        if args.kill:
-            name, _, at = args.kill.partition("@")
-            try:
-                kill = (name, float(at))
-            except ValueError:
-                raise ValueError(f"--kill: expected NAME@SECONDS, got {args.kill!r}") from None
         run = run_bus(sc, args.scenario, args.planner, duration=duration,
-                      scale=1.0 / args.speed, kill=kill, compare=args.compare)
+                      scale=1.0 / args.speed, kill=args.kill, compare=args.compare)
         from paracoord.commands.uav_bus import bus_step_times
 
         res = run.result
@@ -107,11 +96,8 @@ def _simulate(args: argparse.Namespace) -> int:
             raise ValueError("--kill needs --bus (lock-step runs take --stop NAME@SECONDS)")
         stop = {}
         if args.stop:
-            name, _, at = args.stop.partition("@")
-            try:
-                stop = {name: float(at)}
-            except ValueError:
-                raise ValueError(f"--stop: expected NAME@SECONDS, got {args.stop!r}") from None
+            name, at = args.stop
+            stop = {name: at}
         bar = None
         try:
             from tqdm import tqdm
@@ -180,13 +166,14 @@ def register(subparsers: Any) -> None:
                    help="processes over Zenoh in wall time (router, plant, planners)")
     s.add_argument("--speed", type=float, default=4.0,
                    help="with --bus: simulated seconds per wall second (default 4)")
-    s.add_argument("--kill", metavar="NODE@SECONDS",
+    s.add_argument("--kill", metavar="NODE@SECONDS", type=node_at_time,
                    help="with --bus: SIGKILL a planner process at this simulated time")
-    s.add_argument("--stop", metavar="NODE@SECONDS",
+    s.add_argument("--stop", metavar="NODE@SECONDS", type=node_at_time,
                    help="lock-step: the node makes no release from this time on")
     s.add_argument("--compare", action="store_true",
                    help="with --bus: also run lock-step and compare the trajectories")
-    s.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR")
+    s.add_argument("--plots", metavar="DIR", type=plot_directory,
+                   help="write PNG figures into DIR")
     s.add_argument("--progress", action="store_true",
                    help="progress bar on stderr even when it is not a terminal")
     s.add_argument("--json", action="store_true", help="print one JSON object")
