@@ -557,9 +557,9 @@ def run_coordinator(args: Any) -> int:
 
     setup_logging(args.log_level)
     runtime = ProcessRuntime(args.parent_pid).install()
-    if args.request_timeout <= 0 or args.retries < 0:
-        print("paracoord coordinator: error: --request-timeout must be positive and "
-              "--retries non-negative", file=sys.stderr)
+    if args.request_timeout <= 0 or args.retries < 0 or args.max_recoveries < 0:
+        print("paracoord coordinator: error: --request-timeout must be positive, "
+              "--retries and --max-recoveries non-negative", file=sys.stderr)
         return 2
     try:
         keys.check_name(args.deployment, "deployment")
@@ -575,7 +575,7 @@ def run_coordinator(args: Any) -> int:
         policy=RetryPolicy(timeout_s=args.request_timeout, retries=args.retries),
         heartbeat_period_s=args.heartbeat or None,
         limits=limits,
-        max_recoveries=max(0, args.max_recoveries),
+        max_recoveries=args.max_recoveries,
     )
     options = zenoh_options_from_args(args, default_connect=[DEFAULT_ENDPOINT])
     try:

@@ -553,7 +553,7 @@ def result_table(outcome: LaunchOutcome, problem: CoupledProblem) -> str:
 
 def add_launch_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags shared by every ``paracoord launch FAMILY``."""
-    parser.add_argument("--agents", "-a", type=int, default=2,
+    parser.add_argument("--agents", "-a", type=positive_int, default=2,
                         help="Agent processes (default 2).")
     parser.add_argument("--ids-per-agent", type=positive_int, default=None,
                         help="Agent ids per process (default: one subproblem per id).")

@@ -141,7 +141,7 @@ def test_help_lists_every_command(prefix):
 #: himpc@nan`` ran and then failed with an internal error, ``uav simulate --bus --kill
 #: plan-leader@nan`` ran without the kill, ``--plots`` into a directory that cannot be
 #: made ran the whole benchmark or scenario and then failed). The flags that their commands check
-#: with a message of their own (``launch --agents``, ``uav simulate --duration``, ...)
+#: with a message of their own (``uav simulate --duration``, ``coordinator --retries``, ...)
 #: are tested there.
 BAD_NUMBERS = [
     (["solve", "p.json", "--tol", "nan"], "--tol"),
@@ -159,6 +159,7 @@ BAD_NUMBERS = [
     (["launch", "random", "--subsystems", "0"], "--subsystems"),
     (["launch", "random", "--coupling", "-1"], "--coupling"),
     (["launch", "random", "--seed", "-1"], "--seed"),
+    (["launch", "random", "--agents", "0"], "--agents"),
     (["launch", "water", "--horizon", "0"], "--horizon"),
     (["bench", "random", "--seed", "-1"], "--seed"),
     (["bench", "bus", "--seed", "-1"], "--seed"),
@@ -216,6 +217,15 @@ def test_node_params_that_are_no_json_object_are_one_clear_line(params, needle):
     err = out.stderr.strip()
     assert out.returncode == 2
     assert err.startswith(f"paracoord node: error: {needle}") and "\n" not in err, err
+
+
+@pytest.mark.parametrize("flags", [["--max-recoveries", "-1"], ["--retries", "-1"],
+                                   ["--request-timeout", "0"]])
+def test_coordinator_refuses_bad_counts_before_it_connects(flags):
+    # Port 1 on loopback: a session would fail, so exit code 2 means the check came first.
+    out = _run("coordinator", "--deployment", "d", "--connect", "tcp/127.0.0.1:1", *flags)
+    assert out.returncode == 2, out.stderr
+    assert flags[0] in out.stderr and "Traceback" not in out.stderr
 
 
 def test_a_plot_directory_is_made_with_its_parents(tmp_path):

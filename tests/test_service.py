@@ -255,7 +255,7 @@ def test_cli_errors_are_messages_not_tracebacks(tmp_path):
     assert r.returncode == 2 and b"--id" in r.stderr
     r = subprocess.run(cli("launch", "random", "--agents", "0"), capture_output=True,
                        timeout=30, env=env, cwd=cwd)
-    assert r.returncode == 1 and b"at least 1" in r.stderr and b"Traceback" not in r.stderr
+    assert r.returncode == 2 and b"argument --agents" in r.stderr and b"Traceback" not in r.stderr
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
     r = subprocess.run(cli("agent", "--id", "s0", "--problem", str(bad), "--connect",
