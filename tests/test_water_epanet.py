@@ -361,6 +361,7 @@ def test_cli_import_options_reach_the_network(tmp_path, capsys):
         (["water", "import", "Anytown"], "junction '5'"),
         (["water", "import", "Net1", "--max-velocity", "-1"], "max_velocity"),
         (["water", "qp", "/no/such.json"], "no such file"),
+        (["water", "qp", "nope"], "not a generated network (dwn3, medium, barcelona)"),
     ],
 )
 def test_cli_bad_input_exits_2_with_one_line(argv, message, capsys, tmp_path):
@@ -380,6 +381,14 @@ def test_cli_qp_counts_coupling_rows(tmp_path, capsys):
     fig = json.loads(capsys.readouterr().out)
     assert fig["qp"]["coupling_rows"] == 4 * fig["interaction_flows"] > 0
     assert fig["solves"]["parametric"]["max_flow_diff_over_range"] <= 1e-6
+
+
+def test_cli_qp_takes_a_generated_network_by_name(capsys):
+    code = water_main(["water", "qp", "dwn3", "--groups", "2", "--horizon", "3", "--json",
+                       "--no-progress"])
+    assert code == 0
+    fig = json.loads(capsys.readouterr().out)
+    assert fig["qp"]["coupling_rows"] == 3 * fig["interaction_flows"] > 0
 
 
 def test_load_network_source(tmp_path):

@@ -258,9 +258,21 @@ def _format_qp(fig: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _qp_network(text: str) -> Any:
+    """The network of ``water qp NET``: a file, else a generated network by name."""
+    from plants.water.network import NetworkError
+    from plants.water.network_source import GENERATED_NETWORKS, load_network_source
+
+    if Path(text).is_file():
+        return load_network_source(None, text)
+    if text in GENERATED_NETWORKS:
+        return load_network_source(text, None)
+    raise NetworkError(f"NET {text!r}: no such file, and not a generated network "
+                       f"({', '.join(GENERATED_NETWORKS)})")
+
+
 def _cmd_qp(args: argparse.Namespace) -> int:
     from plants.water.network import NetworkError
-    from plants.water.network_source import load_network_source
     from plants.water.partition import PartitionError
 
     methods = tuple(m for m in args.solve.split(",") if m) if args.solve else ()
@@ -270,7 +282,7 @@ def _cmd_qp(args: argparse.Namespace) -> int:
             args, f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(SOLVE_METHODS)}"
         )
     try:
-        net = load_network_source(None, args.network_file)
+        net = _qp_network(args.network_file)
         fig = qp_figures(
             net, args.groups, args.horizon, args.partition, methods, not args.no_progress,
             validate=not args.no_validate,
@@ -353,7 +365,9 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
 
 def _add_qp(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("qp", help="size of a network's MPC QP; optionally time one solve")
-    p.add_argument("network_file", metavar="NET", help="paracoord-water/1 JSON or EPANET .inp")
+    p.add_argument("network_file", metavar="NET",
+                   help="paracoord-water/1 JSON, EPANET .inp, or a generated network "
+                   "(dwn3, medium, barcelona)")
     p.add_argument("--groups", type=positive_int, default=8, help="local MPC agents (8)")
     p.add_argument("--horizon", type=positive_int, default=24, help="MPC horizon, hours (24)")
     p.add_argument("--partition", choices=PARTITIONS, default="auto",
