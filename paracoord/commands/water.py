@@ -26,9 +26,12 @@ import re
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from paracoord.cli_args import positive_int
+
+if TYPE_CHECKING:
+    from plants.water.network import Network
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -258,7 +261,7 @@ def _format_qp(fig: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _qp_network(text: str) -> Any:
+def _qp_network(text: str) -> Network:
     """The network of ``water qp NET``: a file, else a generated network by name."""
     from plants.water.network import NetworkError
     from plants.water.network_source import GENERATED_NETWORKS, load_network_source
