@@ -383,9 +383,8 @@ def _simulate_bus(args: argparse.Namespace, controllers: list[str], setup: Any,
         raise UsageError("--bus: give exactly one controller")
     if not args.speed > 0:
         raise UsageError(f"--speed: must be positive, got {args.speed:g}")
-    kill = args.kill
     c = controllers[0]
-    run = run_bus(c, setup, scale=1.0 / args.speed, t_end=args.t_end, kill=kill,
+    run = run_bus(c, setup, scale=1.0 / args.speed, t_end=args.t_end, kill=args.kill,
                   gain=args.gain, topology=args.topology)
     v = bus_violations(run, setup)
     out = {"scenario": scenario_name, "controller": c, "bus": run.report,
