@@ -22,7 +22,9 @@ is primal feasible and has correctly signed multipliers, checked within
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -156,18 +158,9 @@ class PathSolver:
         self.stats.requests += 1
         t0 = time.process_time()
         proposals_s = self.stats.interior_point_s
-        start = self.state
-        # The homotopies change the factorization in place: a failed move must not leave
-        # the last point on another active set (the next move, or a report of the same
-        # point, would read it there).
-        saved = (start.kkt.active.copy(), start.kkt.upper.copy()) if start is not None \
-            else None
         try:
-            changes = self._move(g)
-        except Exception:
-            if saved is not None and self.state is start:
-                self._restore(start, *saved)
-            raise
+            with self._restored_on_failure():
+                changes = self._move(g)
         finally:
             self.stats.homotopy_s += time.process_time() - t0 - (self.stats.interior_point_s
                                                                  - proposals_s)
@@ -315,18 +308,14 @@ class PathSolver:
         zero = np.zeros(self.qp.n_rows)
         t0 = time.process_time()
         self.stats.requests += 1
-        start = self.state
-        # The homotopy changes the factorization in place: a failed one must not leave
-        # the start's point on another active set.
-        active0, upper0 = start.kkt.active.copy(), start.kkt.upper.copy()
         try:
-            state, segments, t, _changes = follow(start, self.g, dg, self.bl, zero,
-                                                  self.bu, zero, t_end, record=True,
-                                                  max_changes=max_changes,
-                                                  stop_slope=stop_slope)
+            with self._restored_on_failure():
+                state, segments, t, _changes = follow(self.state, self.g, dg, self.bl, zero,
+                                                      self.bu, zero, t_end, record=True,
+                                                      max_changes=max_changes,
+                                                      stop_slope=stop_slope)
         except (HomotopyError, SingularActiveSetError) as err:
             self.stats.failures.append(f"trace: {err}")
-            self._restore(start, active0, upper0)
             raise AgentError(self.name, "solver", f"homotopy along the ray failed: {err}") \
                 from None
         finally:
@@ -338,6 +327,26 @@ class PathSolver:
         self.state = state
         self.g = self.g + t * dg
         return segments, t
+
+    @contextlib.contextmanager
+    def _restored_on_failure(self) -> Iterator[None]:
+        """On an exception, the state put back on the active set it had on entry.
+
+        The homotopies change the factorization in place: a failed move or ray must not
+        leave the last point on another active set (the next move, or a report of the
+        same point, would read it there).
+        """
+        start = self.state
+        if start is None:
+            yield
+            return
+        active, upper = start.kkt.active.copy(), start.kkt.upper.copy()
+        try:
+            yield
+        except Exception:
+            if self.state is start:
+                self._restore(start, active, upper)
+            raise
 
     def _restore(self, start: ActiveSetState, active: np.ndarray, upper: np.ndarray) -> None:
         """Put the state back at ``start``'s point on its active set ``(active, upper)``."""
