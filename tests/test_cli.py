@@ -247,3 +247,47 @@ def test_number_types_draw_their_lines():
                      (positive_float, "nan"), (positive_float, "-inf")]:
         with pytest.raises(ap.ArgumentTypeError):
             fn(text)
+
+
+BAD_BUS_FLAGS = [
+    (["router", "--listen", "bogus"], "--listen"),
+    (["router", "--listen", "tcp/127.0.0.1:99999"], "--listen"),
+    (["router", "--connect", "tcp/:7447"], "--connect"),
+    (["router", "--config", "/nonexistent/zenoh.json5"], "--config"),
+    (["coordinator", "--deployment", "d", "--connect", "tcp/localhost"], "--connect"),
+    (["agent", "--id", "s0", "--listen", "http/127.0.0.1:80"], "--listen"),
+    (["submit", "--status", "--connect", "tcp/localhost:7447x"], "--connect"),
+    (["submit", "--status", "--config", "/"], "--config"),
+    (["nodes", "list", "--connect", "udp"], "--connect"),
+]
+
+
+@pytest.mark.parametrize(("argv", "flag"), BAD_BUS_FLAGS,
+                         ids=[" ".join(a) for a, _ in BAD_BUS_FLAGS])
+def test_bad_endpoints_and_config_files_are_refused_by_the_parser(argv, flag, capsys):
+    from paracoord.cli import build_parser
+
+    with pytest.raises(SystemExit) as info:
+        build_parser().parse_args(argv)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument {flag}" in err, err
+    assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1:7447", "tcp/0.0.0.0:0", "tls/router:7448",
+                                      "tcp/[::1]:7447", "udp/10.0.0.1:7447?iface=eth0",
+                                      "unixsock-stream//tmp/zenoh.sock", "quic/h:1#x=y"])
+def test_good_endpoints_are_accepted(endpoint):
+    from protocol.bus.zenoh_bus import zenoh_endpoint
+
+    assert zenoh_endpoint(endpoint) == endpoint
+
+
+def test_a_zenoh_error_loses_its_rust_source_location():
+    from protocol.bus.zenoh_bus import zenoh_message
+
+    raw = RuntimeError('Json5Err(Message { msg: "Endpoints must be ...: bogus at /root/.cargo/'
+                       'git/x/endpoint.rs:615.", location: None }) at /root/.cargo/x/config.rs:86.')
+    assert zenoh_message(raw) == ('Json5Err(Message { msg: "Endpoints must be ...: bogus", '
+                                  'location: None })')

@@ -17,6 +17,7 @@ from typing import Any
 
 from paracoord.cli_args import positive_float, positive_int
 from protocol import keys
+from protocol.bus.zenoh_bus import zenoh_config_file, zenoh_endpoint
 
 __all__ = ["guard", "register"]
 
@@ -178,11 +179,11 @@ def register(subparsers: Any) -> None:
                               description="A Zenoh session in router mode, multicast "
                               "scouting off, explicit listen endpoints.")
     p.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
-                   help="Listen endpoint (repeatable; default tcp/127.0.0.1:7447; use "
-                   "tcp/0.0.0.0:7447 for multi-host).")
+                   type=zenoh_endpoint, help="Listen endpoint (repeatable; default "
+                   "tcp/127.0.0.1:7447; use tcp/0.0.0.0:7447 for multi-host).")
     p.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
-                   help="Other router to connect to (repeatable).")
-    p.add_argument("--config", "-c", default=None, metavar="FILE",
+                   type=zenoh_endpoint, help="Other router to connect to (repeatable).")
+    p.add_argument("--config", "-c", default=None, metavar="FILE", type=zenoh_config_file,
                    help="A Zenoh JSON5 configuration file (e.g. docker/zenoh-router.json5).")
     p.add_argument("--no-multicast-scouting", dest="multicast_scouting", action="store_false",
                    default=False, help="Disable multicast scouting (the default).")

@@ -29,10 +29,13 @@ import contextlib
 import json
 import logging
 import math
+import os
+import re
 import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, NoReturn
 
 from protocol.bus.base import (
@@ -105,7 +108,8 @@ class ZenohOptions:
         try:
             conf = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
         except Exception as exc:
-            raise BusError(f"cannot read Zenoh config {self.config_file!r}: {exc}") from exc
+            raise BusError(f"cannot read Zenoh config {self.config_file!r}: "
+                           f"{zenoh_message(exc)}") from exc
         try:
             conf.insert_json5("mode", json.dumps(self.mode))
             if self.connect:
@@ -121,12 +125,56 @@ class ZenohOptions:
         except BusError:
             raise
         except Exception as exc:
-            raise BusError(f"invalid Zenoh configuration: {exc}") from exc
+            raise BusError(f"invalid Zenoh configuration: {zenoh_message(exc)}") from exc
         return conf
 
     def describe(self) -> str:
         where = ", ".join(self.connect or self.listen) or "no explicit endpoint"
         return f"{self.mode} ({where})"
+
+
+#: Zenoh's link protocols (``<protocol>/<address>[?<metadata>][#<config>]``), and those
+#: whose address is ``HOST:PORT``.
+_LINK_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe",
+                             "serial", "vsock"})
+_HOST_PORT_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
+#: The source location that Zenoh's Rust errors end with (`` at /path/file.rs:615.``).
+_RUST_LOCATION = re.compile(r" at \S+\.rs:\d+\.?")
+
+
+def zenoh_endpoint(text: str) -> str:
+    """argparse type: a Zenoh endpoint such as ``tcp/127.0.0.1:7447``.
+
+    Checked before a session is opened, so that a mistyped endpoint is a usage error
+    with one line naming it (Zenoh itself refuses it only when the session opens).
+    """
+    protocol, sep, rest = text.partition("/")
+    address = rest.split("?", 1)[0].split("#", 1)[0]
+    if not sep or protocol not in _LINK_PROTOCOLS or not address:
+        raise argparse.ArgumentTypeError(
+            f"expected PROTOCOL/ADDRESS such as tcp/127.0.0.1:7447 (protocols: "
+            f"{', '.join(sorted(_LINK_PROTOCOLS))}), got {text!r}")
+    if protocol in _HOST_PORT_PROTOCOLS:
+        host, colon, port = address.rpartition(":")
+        if not colon or not host or not port.isdigit() or int(port) > 65535:
+            raise argparse.ArgumentTypeError(
+                f"expected {protocol}/HOST:PORT with a port of 0-65535, got {text!r}")
+    return text
+
+
+def zenoh_config_file(text: str) -> str:
+    """argparse type: a Zenoh configuration file that exists and can be read."""
+    path = Path(text)
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"no such file: {text!r}")
+    if not os.access(path, os.R_OK):
+        raise argparse.ArgumentTypeError(f"cannot read {text!r}")
+    return text
+
+
+def zenoh_message(exc: BaseException) -> str:
+    """A Zenoh error as one line, without the Rust source location it carries."""
+    return " ".join(_RUST_LOCATION.sub("", str(exc)).split())
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser, default_mode: str = "client",
@@ -136,11 +184,14 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, default_mode: str = "cl
     group.add_argument("--mode", "-m", dest="mode", choices=list(modes), default=default_mode,
                        help=f"Zenoh session mode (default {default_mode}).")
     group.add_argument("--connect", "-e", dest="connect", metavar="ENDPOINT", action="append",
-                       default=None, help="Endpoint to connect to, e.g. tcp/127.0.0.1:7447 "
+                       type=zenoh_endpoint, default=None,
+                       help="Endpoint to connect to, e.g. tcp/127.0.0.1:7447 "
                        "(repeatable).")
     group.add_argument("--listen", "-l", dest="listen", metavar="ENDPOINT", action="append",
-                       default=None, help="Endpoint to listen on (repeatable).")
+                       type=zenoh_endpoint, default=None,
+                       help="Endpoint to listen on (repeatable).")
     group.add_argument("--config", "-c", dest="config", metavar="FILE", default=None,
+                       type=zenoh_config_file,
                        help="A Zenoh JSON5 configuration file.")
     group.add_argument("--no-multicast-scouting", dest="multicast_scouting",
                        action="store_false", default=False,
@@ -297,8 +348,8 @@ class ZenohBus(DeclarationTracker, Bus):
         try:
             self._session = zenoh.open(conf)
         except Exception as exc:
-            raise BusError(f"cannot open a Zenoh session as {self.options.describe()}: {exc}") \
-                from exc
+            raise BusError(f"cannot open a Zenoh session as {self.options.describe()}: "
+                           f"{zenoh_message(exc)}") from exc
         self._init_tracking()
         self._publishers: dict[tuple[str, QoS | None], Any] = {}
 
