@@ -69,9 +69,9 @@ def int_list(text: str) -> list[int]:
     return values
 
 
-def plot_directory(text: str) -> str:
-    """argparse type: a directory for figures, made (with its parents) if missing and
-    checked writable before the run whose figures it receives starts."""
+def writable_directory(text: str) -> str:
+    """argparse type: a directory for figures or logs, made (with its parents) if missing
+    and checked writable before the run whose files it receives starts."""
     path = Path(text)
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -80,6 +80,21 @@ def plot_directory(text: str) -> str:
             f"cannot make the directory {text!r}: {err.strerror or err}") from None
     if not os.access(path, os.W_OK | os.X_OK):
         raise argparse.ArgumentTypeError(f"the directory {text!r} is not writable")
+    return text
+
+
+def output_file(text: str) -> str:
+    """argparse type: a file to write, in a directory that exists and is writable (checked
+    before the run whose results it receives starts)."""
+    path = Path(text)
+    parent = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a directory, expected a file name")
+    if not parent.is_dir():
+        raise argparse.ArgumentTypeError(f"no such directory: {str(parent)!r}")
+    if not os.access(parent, os.W_OK | os.X_OK) or (path.exists()
+                                                     and not os.access(path, os.W_OK)):
+        raise argparse.ArgumentTypeError(f"cannot write {text!r}")
     return text
 
 

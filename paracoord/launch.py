@@ -34,7 +34,13 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from coordinator.result import SolveResult
-from paracoord.cli_args import nonnegative_int, port_number, positive_float, positive_int
+from paracoord.cli_args import (
+    nonnegative_int,
+    port_number,
+    positive_float,
+    positive_int,
+    writable_directory,
+)
 from protocol.problem import CoupledProblem
 
 __all__ = [
@@ -572,7 +578,7 @@ def add_launch_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Deadline of one request to an agent (default 30 s).")
     parser.add_argument("--hold", action="store_true",
                         help="Keep everything running after the solve until Ctrl-C.")
-    parser.add_argument("--log-dir", default=None,
+    parser.add_argument("--log-dir", default=None, type=writable_directory,
                         help="Keep the processes' logs in this directory.")
 
 

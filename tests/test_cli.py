@@ -188,6 +188,13 @@ BAD_NUMBERS = [
     (["nodes", "list", "--wait", "-1"], "--wait"),
     (["security", "init", "d", "-d", "x", "--port", "0"], "--port"),
     (["security", "check", "-c", "z.json5", "--timeout", "0"], "--timeout"),
+    (["uav", "simulate", "--bus", "--speed", "inf"], "--speed"),
+    (["hier", "simulate", "--controller", "himpc", "--bus", "--speed", "0"], "--speed"),
+    (["hier", "simulate", "--controller", "himpc", "--out", "/proc/paracoord/x.npz"], "--out"),
+    (["hier", "simulate", "--controller", "himpc", "--out", "/tmp"], "--out"),
+    (["water", "import", "Net1", "-o", "/nonexistent/net1.json"], "-o/--output"),
+    (["launch", "random", "--log-dir", "/proc/paracoord-logs"], "--log-dir"),
+    (["chaos", "--keep-logs", "/proc/paracoord-logs"], "--keep-logs"),
 ]
 
 
@@ -228,11 +235,11 @@ def test_coordinator_refuses_bad_counts_before_it_connects(flags):
     assert flags[0] in out.stderr and "Traceback" not in out.stderr
 
 
-def test_a_plot_directory_is_made_with_its_parents(tmp_path):
-    from paracoord.cli_args import plot_directory
+def test_a_writable_directory_is_made_with_its_parents(tmp_path):
+    from paracoord.cli_args import writable_directory
 
     target = tmp_path / "a" / "b"
-    assert plot_directory(str(target)) == str(target) and target.is_dir()
+    assert writable_directory(str(target)) == str(target) and target.is_dir()
 
 
 def test_number_types_draw_their_lines():
@@ -291,3 +298,48 @@ def test_a_zenoh_error_loses_its_rust_source_location():
                        'git/x/endpoint.rs:615.", location: None }) at /root/.cargo/x/config.rs:86.')
     assert zenoh_message(raw) == ('Json5Err(Message { msg: "Endpoints must be ...: bogus", '
                                   'location: None })')
+
+
+@pytest.mark.parametrize(("argv", "needle"), [
+    (["uav", "simulate", "--speed", "2"], "--speed and --compare apply to --bus runs only"),
+    (["uav", "simulate", "--compare"], "--speed and --compare apply to --bus runs only"),
+    (["uav", "simulate", "--bus", "--stop", "plan-leader@3"], "--stop applies to lock-step"),
+    (["hier", "simulate", "--controller", "himpc", "--speed", "2"], "apply to --bus runs only"),
+])
+def test_flags_of_the_other_mode_are_refused_before_the_run(argv, needle):
+    out = _run(*argv)
+    assert out.returncode == 2, out.stderr
+    assert needle in out.stderr and "Traceback" not in out.stderr
+
+
+def test_an_output_file_needs_a_writable_directory(tmp_path):
+    import argparse as ap
+
+    from paracoord.cli_args import output_file
+
+    assert output_file(str(tmp_path / "run.npz")) == str(tmp_path / "run.npz")
+    assert output_file("run.json") == "run.json"  # the current directory
+    for bad in [str(tmp_path), str(tmp_path / "missing" / "run.npz")]:
+        with pytest.raises(ap.ArgumentTypeError):
+            output_file(bad)
+
+
+@pytest.mark.parametrize(("content", "needle"), [
+    (None, "--update: cannot read"),
+    ("{bad", "is not JSON"),
+    (b"\xff\xfe", "is not JSON"),
+    ("[1, 2]", "one JSON object"),
+    ('{"warm_start": "no"}', "'warm_start' must be true or false"),
+    ('{"updates": {"s0": {"H": [1]}}}', "unknown field(s) ['H']"),
+])
+def test_a_bad_update_file_is_one_line_naming_the_problem(tmp_path, content, needle):
+    from paracoord.commands.service import _read_updates
+
+    path = tmp_path / "update.json"
+    if isinstance(content, bytes):
+        path.write_bytes(content)
+    elif content is not None:
+        path.write_text(content)
+    with pytest.raises(ValueError) as info:
+        _read_updates(str(path))
+    assert needle in str(info.value) and "\n" not in str(info.value)

@@ -53,9 +53,9 @@ from paracoord.bench.random_qp import machine_description
 from paracoord.cli_args import (
     int_list,
     nonnegative_int,
-    plot_directory,
     positive_float,
     positive_int,
+    writable_directory,
 )
 from plants.water import (
     MpcLayout,
@@ -824,7 +824,7 @@ def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
     b.add_argument("--admm-max-iterations", type=positive_int, default=500)
     b.add_argument("--scale-sweep", type=int_list, default=None,
                    help="run scaled_network(k) for each k (Figure 27), e.g. 1,2,4")
-    b.add_argument("--plots", default=None, type=plot_directory,
+    b.add_argument("--plots", default=None, type=writable_directory,
                    help="directory for PNG plots")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.add_argument("--no-progress", action="store_true")

@@ -20,7 +20,7 @@ import json
 import sys
 from pathlib import Path
 
-from paracoord.cli_args import EXIT_FAILED, EXIT_USAGE, report_error
+from paracoord.cli_args import EXIT_FAILED, EXIT_USAGE, report_error, writable_directory
 
 __all__ = ["register"]
 
@@ -78,6 +78,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--budget", type=float, default=840.0, metavar="SECONDS",
                    help="Time budget: cases that would start later are skipped (default "
                    "840 s).")
-    p.add_argument("--keep-logs", default=None, metavar="DIR",
+    p.add_argument("--keep-logs", default=None, metavar="DIR", type=writable_directory,
                    help="Keep every process's log under DIR (default: a temporary folder).")
     p.set_defaults(func=_run)

@@ -24,7 +24,15 @@ from typing import Any
 
 import numpy as np
 
-from paracoord.cli_args import EXIT_OK, guarded, node_at_time, plot_directory, print_usage
+from paracoord.cli_args import (
+    EXIT_OK,
+    guarded,
+    node_at_time,
+    output_file,
+    positive_float,
+    print_usage,
+    writable_directory,
+)
 
 __all__ = ["main", "register"]
 
@@ -309,6 +317,10 @@ def _print_table(out: dict[str, Any], section: int) -> None:
                   f"{max(info['disturbance_bound']):.2e}{extra}")
 
 
+#: Simulated seconds per wall second of a --bus run unless --speed says otherwise.
+_BUS_SPEED = 5.0
+
+
 def _simulate(args: argparse.Namespace) -> int:
     from agents.hierarchical.nodes import simulate
     from agents.hierarchical.scenario import CONTROLLERS, SCENARIOS, make_setup
@@ -331,7 +343,7 @@ def _simulate(args: argparse.Namespace) -> int:
         raise UsageError(f"--t-end: must be in (0, {scenario.t_end:g}], got {args.t_end:g}")
     if args.bus:
         return _simulate_bus(args, controllers, setup, scenario_name)
-    if args.kill or args.speed != 5.0:
+    if args.kill or args.speed is not None:
         raise UsageError("--kill and --speed apply to --bus runs only")
     if args.t_end is not None:
         from dataclasses import replace
@@ -381,10 +393,9 @@ def _simulate_bus(args: argparse.Namespace, controllers: list[str], setup: Any,
 
     if len(controllers) != 1:
         raise UsageError("--bus: give exactly one controller")
-    if not args.speed > 0:
-        raise UsageError(f"--speed: must be positive, got {args.speed:g}")
+    speed = _BUS_SPEED if args.speed is None else args.speed
     c = controllers[0]
-    run = run_bus(c, setup, scale=1.0 / args.speed, t_end=args.t_end, kill=args.kill,
+    run = run_bus(c, setup, scale=1.0 / speed, t_end=args.t_end, kill=args.kill,
                   gain=args.gain, topology=args.topology)
     v = bus_violations(run, setup)
     out = {"scenario": scenario_name, "controller": c, "bus": run.report,
@@ -396,7 +407,7 @@ def _simulate_bus(args: argparse.Namespace, controllers: list[str], setup: Any,
     else:
         rep = run.report
         eq = rep["lockstep_equal"]
-        print(f"{c} over the bus ({scenario_name}, {len(run.t)} lower steps, speed x{args.speed:g},"
+        print(f"{c} over the bus ({scenario_name}, {len(run.t)} lower steps, speed x{speed:g},"
               f" missing steps {rep['missing_steps']}):")
         for name, value in out["max_violation"].items():
             if value > 0:
@@ -493,7 +504,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
                    help="dK_y of section 2: the printed 0 in row 8 read as 1 (default) or "
                         "as printed")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--plots", metavar="DIR", type=plot_directory,
+    p.add_argument("--plots", metavar="DIR", type=writable_directory,
                    help="write PNG figures into DIR")
 
 
@@ -523,13 +534,14 @@ def register(subparsers: Any) -> None:
     s.add_argument("--N", type=int, help="upper period in lower steps (default 49; 42 in "
                    "section 3)")
     s.add_argument("--Ni", help="DHiMPC periods N1,N2,N3 (default 51,32,25)")
-    s.add_argument("--out", metavar="FILE", help="trajectories to FILE (.npz or .json)")
+    s.add_argument("--out", metavar="FILE", type=output_file,
+                   help="trajectories to FILE (.npz or .json)")
     s.add_argument("--t-end", type=float, help="simulated time to run (default the scenario's)")
     s.add_argument("--bus", action="store_true",
                    help="run the nodes as processes over Zenoh in wall time (a router, the "
                         "plant process and one process per upper layer) and compare with the "
                         "lock-step run")
-    s.add_argument("--speed", type=float, default=5.0,
+    s.add_argument("--speed", type=positive_float, default=None,
                    help="--bus: simulated seconds per wall second (default 5)")
     s.add_argument("--kill", metavar="NAME@SECONDS", type=node_at_time,
                    help="--bus: SIGKILL upper node NAME at that scenario time")

@@ -69,10 +69,15 @@ def _launch(args: argparse.Namespace) -> int:
 
 def _read_updates(path: str) -> tuple[dict[str, dict[str, Any]], list[float] | None, bool]:
     """``{"updates": {"s0": {"f": [...], "ub": [...]}}, "n": [...], "warm_start": true}``."""
-    with open(path, encoding="utf-8") as fh:
-        doc = json.load(fh)
+    try:
+        with open(path, encoding="utf-8") as fh:
+            doc = json.load(fh)
+    except OSError as exc:
+        raise ValueError(f"--update: cannot read {path!r}: {exc.strerror or exc}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"--update: {path!r} is not JSON: {exc}") from None
     if not isinstance(doc, dict):
-        raise ValueError("an update file holds one JSON object")
+        raise ValueError("--update: an update file holds one JSON object")
     unknown = set(doc) - {"updates", "n", "warm_start"}
     if unknown:
         raise ValueError(f"unknown key(s) {sorted(unknown)} in {path} "
@@ -87,7 +92,10 @@ def _read_updates(path: str) -> tuple[dict[str, dict[str, Any]], list[float] | N
         if bad:
             raise ValueError(f"updates[{name!r}]: unknown field(s) {sorted(bad)} "
                              "(allowed: f, b, beq, lb, ub)")
-    return updates, doc.get("n"), bool(doc.get("warm_start", True))
+    warm = doc.get("warm_start", True)
+    if not isinstance(warm, bool):
+        raise ValueError(f"'warm_start' must be true or false, got {warm!r}")
+    return updates, doc.get("n"), warm
 
 
 def _submit(args: argparse.Namespace) -> int:

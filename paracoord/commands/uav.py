@@ -18,7 +18,14 @@ from typing import Any
 
 import numpy as np
 
-from paracoord.cli_args import EXIT_OK, guarded, node_at_time, plot_directory, print_usage
+from paracoord.cli_args import (
+    EXIT_OK,
+    guarded,
+    node_at_time,
+    positive_float,
+    print_usage,
+    writable_directory,
+)
 
 __all__ = ["register", "run_report"]
 
@@ -65,6 +72,10 @@ def run_report(res: Any) -> dict[str, Any]:
     return out
 
 
+#: Simulated seconds per wall second of a --bus run unless --speed says otherwise.
+_BUS_SPEED = 4.0
+
+
 def _simulate(args: argparse.Namespace) -> int:
     from agents.uav.nodes import PLANNERS, simulate
     from agents.uav.scenario import load
@@ -78,10 +89,12 @@ def _simulate(args: argparse.Namespace) -> int:
     if args.bus:
         from paracoord.commands.uav_bus import run_bus
 
-        if not (math.isfinite(args.speed) and args.speed > 0):
-            raise ValueError(f"--speed: must be positive, got {args.speed}")
+        if args.stop:
+            raise ValueError("--stop applies to lock-step runs (a --bus run takes "
+                             "--kill NAME@SECONDS)")
+        speed = _BUS_SPEED if args.speed is None else args.speed
         run = run_bus(sc, args.scenario, args.planner, duration=duration,
-                      scale=1.0 / args.speed, kill=args.kill, compare=args.compare)
+                      scale=1.0 / speed, kill=args.kill, compare=args.compare)
         from paracoord.commands.uav_bus import bus_step_times
 
         res = run.result
@@ -94,6 +107,8 @@ def _simulate(args: argparse.Namespace) -> int:
     else:
         if args.kill:
             raise ValueError("--kill needs --bus (lock-step runs take --stop NAME@SECONDS)")
+        if args.speed is not None or args.compare:
+            raise ValueError("--speed and --compare apply to --bus runs only")
         stop = {}
         if args.stop:
             name, at = args.stop
@@ -164,7 +179,7 @@ def register(subparsers: Any) -> None:
     s.add_argument("--duration", type=float, help="simulated seconds (default the scenario's)")
     s.add_argument("--bus", action="store_true",
                    help="processes over Zenoh in wall time (router, plant, planners)")
-    s.add_argument("--speed", type=float, default=4.0,
+    s.add_argument("--speed", type=positive_float, default=None,
                    help="with --bus: simulated seconds per wall second (default 4)")
     s.add_argument("--kill", metavar="NODE@SECONDS", type=node_at_time,
                    help="with --bus: SIGKILL a planner process at this simulated time")
@@ -172,7 +187,7 @@ def register(subparsers: Any) -> None:
                    help="lock-step: the node makes no release from this time on")
     s.add_argument("--compare", action="store_true",
                    help="with --bus: also run lock-step and compare the trajectories")
-    s.add_argument("--plots", metavar="DIR", type=plot_directory,
+    s.add_argument("--plots", metavar="DIR", type=writable_directory,
                    help="write PNG figures into DIR")
     s.add_argument("--progress", action="store_true",
                    help="progress bar on stderr even when it is not a terminal")

@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from paracoord.cli_args import positive_int
+from paracoord.cli_args import output_file, positive_int
 
 if TYPE_CHECKING:
     from plants.water.network import Network
@@ -336,7 +336,7 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("inp", metavar="NET.inp",
                    help="EPANET input file, or the name of a shipped network (water list)")
-    p.add_argument("-o", "--output", default=None,
+    p.add_argument("-o", "--output", default=None, type=output_file,
                    help="output file (default: NET.json in the current directory)")
     p.add_argument("--skeletonize", type=diameter, default=None, metavar="D",
                    help="skeletonize with wntr.morph.skeletonize: pipes up to diameter D "
