@@ -13,6 +13,7 @@ import io
 import json
 import re
 import tomllib
+from pathlib import Path
 
 import pytest
 
@@ -86,10 +87,49 @@ def _parser():
     return build_parser()
 
 
-def test_compose_commands_are_real_cli_commands(compose):
+def _mounts(service: dict, security: Path) -> list[tuple[str, Path]]:
+    """``(container path, host path)`` of a service's volumes: the repository's files, and
+    the security bundle where the compose default (``./security``) would put it."""
+    out = []
+    for volume in service.get("volumes", []):
+        source, target = _interpolate(str(volume)).split(":")[:2]
+        if source == "./security" or source.startswith("./security/"):
+            host = security / source[len("./security"):].lstrip("/")
+        elif source.startswith("./"):
+            host = DOCKER / source
+        else:
+            continue  # a user-provided data directory
+        out.append((target, host))
+    return out
+
+
+def _in_host(argv: list[str], mounts: list[tuple[str, Path]]) -> list[str]:
+    """``argv`` with container paths under a mount replaced by their host paths."""
+    out = []
+    for arg in argv:
+        for target, host in mounts:
+            if arg == target or arg.startswith(target + "/"):
+                arg = str(host) + arg[len(target):]
+                break
+        out.append(arg)
+    return out
+
+
+def test_compose_commands_are_real_cli_commands(compose, tmp_path):
+    from paracoord.cli import main
+
     parser = _parser()
-    for name, service in compose["services"].items():
-        argv = [_interpolate(str(a)) for a in service["command"]]
+    services = compose["services"]
+    # The bundle the tls services mount, written by the compose's own security-init command
+    # (the config files a command names are checked by the parser).
+    security = tmp_path / "security"
+    init = services["security-init"]
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(_in_host([_interpolate(str(a)) for a in init["command"]],
+                             _mounts(init, security))) == 0
+    for name, service in services.items():
+        argv = _in_host([_interpolate(str(a)) for a in service["command"]],
+                        _mounts(service, security))
         args = parser.parse_args(argv)  # exits (fails the test) on any unknown flag
         assert callable(args.func), name
         help_out = io.StringIO()
