@@ -6,9 +6,11 @@ import os
 
 from hypothesis import HealthCheck, Phase, settings
 
+from tests.hypothesis_budget import hunt_examples
+
 settings.register_profile(
     "ci",
-    max_examples=int(os.environ.get("PARACOORD_HYPOTHESIS_EXAMPLES", "60")),
+    max_examples=hunt_examples(),
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
     # Fixed examples for CI; PARACOORD_HYPOTHESIS_DERANDOMIZE=0 draws new ones each run

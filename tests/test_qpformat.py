@@ -27,6 +27,7 @@ from protocol.qpformat import (
     save_problem,
 )
 from protocol.validation import ProblemError
+from tests.hypothesis_budget import examples
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -377,7 +378,7 @@ def _set(document: Any, path: tuple, value: Any) -> Any:
     return document
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(300), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.sampled_from(BASE_PATHS), _json_values)
 def test_fuzz_json_only_problem_errors(path: tuple, value: Any) -> None:
     document = _set(json.loads(json.dumps(BASE_DOC)), path, value)
@@ -385,14 +386,14 @@ def test_fuzz_json_only_problem_errors(path: tuple, value: Any) -> None:
         loads_json(json.dumps(document))
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=examples(200), deadline=None)
 @given(st.binary(max_size=64))
 def test_fuzz_msgpack_bytes(data: bytes) -> None:
     with contextlib.suppress(ProblemError):
         loads_msgpack(data)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=examples(200), deadline=None)
 @given(st.text(max_size=40))
 def test_fuzz_json_text(text: str) -> None:
     with contextlib.suppress(ProblemError):

@@ -53,6 +53,7 @@ from plants.water.fileformat import dumps, loads  # noqa: E402
 from plants.water.mpc import MpcBuilder  # noqa: E402
 from plants.water.network import NetworkError  # noqa: E402
 from plants.water.partition import PartitionError  # noqa: E402
+from tests.hypothesis_budget import examples  # noqa: E402
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -150,7 +151,7 @@ def test_multipoint_curve_extends_its_last_segment():
     assert head == pytest.approx(np.interp(q_max / 2, *zip(*pts, strict=True)))
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(
     values=st.lists(st.floats(0.0, 5.0), min_size=1, max_size=9),
     step=st.sampled_from([600, 900, 1800, 2700, 3600, 5400, 7200]),
