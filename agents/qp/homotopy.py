@@ -38,7 +38,8 @@ import numpy as np
 from agents.qp.kkt import ActiveSetFactor, kink_kernels
 from agents.qp.local_qp import LocalQP, SingularActiveSetError
 
-__all__ = ["ActiveSetState", "HomotopyError", "PathSegment", "follow", "warm_start_data"]
+__all__ = ["ActiveSetState", "FixedBounds", "HomotopyError", "PathSegment", "follow",
+           "warm_start_data"]
 
 #: Zero-length steps allowed per row before the homotopy gives up (anti-cycling).
 _STALL_FACTOR = 2
@@ -147,6 +148,7 @@ def follow(
     record: bool = False,
     max_changes: int | None = None,
     stop_slope: float | None = None,
+    fixed: FixedBounds | None = None,
 ) -> tuple[ActiveSetState, list[PathSegment], float, int]:
     """Follow the optimal active set from ``t = 0`` (where ``state`` is optimal) to ``t_end``.
 
@@ -171,6 +173,9 @@ def follow(
         ``stop_slope`` the others' slopes at ``t = 0`` (an upper bound of theirs
         further on, the dual being concave) the summed dual decreases beyond
         that point, so its maximizer lies before it.
+    fixed : FixedBounds, optional
+        ``bl0`` and ``bu0`` prepared for the ratio tests, when the bounds do not move
+        (``dbl`` and ``dbu`` zero): a ray in lambda, a move of the cost.
 
     Returns
     -------
@@ -199,7 +204,7 @@ def follow(
     since_refresh = 0
     stalls = 0
     max_stalls = _STALL_FACTOR * n_rows + 10
-    rays = _RayData(qp, bl0, dbl, bu0, dbu, dg)
+    rays = _RayData(qp, bl0, dbl, bu0, dbu, dg) if fixed is None else fixed.ray(dg)
     in_active = np.zeros(n_rows, dtype=bool)
     in_active[kkt.active] = True
     Cx = qp.rows_times(x)
@@ -291,6 +296,34 @@ def follow(
 #: Active-set changes between two fresh KKT solves of the path's point (in between the
 #: point moves along the exact affine path; rounding is reset at every refresh).
 _REFRESH_EVERY = 16
+
+
+class FixedBounds:
+    """Row bounds that a homotopy does not move, prepared once for the ratio tests of every
+    ray on them (an agent answers many rays between two changes of its bounds)."""
+
+    def __init__(self, qp: LocalQP, bl: np.ndarray, bu: np.ndarray) -> None:
+        self.bl = bl
+        self.bu = bu
+        self.fin_up = np.isfinite(bu)
+        self.fin_lo = np.isfinite(bl)
+        self.bu0 = np.where(self.fin_up, bu, 0.0)
+        self.bl0 = np.where(self.fin_lo, bl, 0.0)
+        self.zero = np.zeros(qp.n_rows)
+        self.ineq_rows = ~qp.is_eq
+        self._qp = qp
+
+    def ray(self, dg: np.ndarray) -> _RayData:
+        """The ray data of a homotopy in the linear cost only (rate ``dg``)."""
+        rays = _RayData.__new__(_RayData)
+        rays.qp = self._qp
+        rays.fin_up, rays.fin_lo = self.fin_up, self.fin_lo
+        rays.bu0, rays.bl0 = self.bu0, self.bl0
+        rays.dbu = rays.dbl = self.zero
+        rays.dscale = 1.0 + float(np.max(np.abs(dg), initial=0.0))
+        rays.ineq_rows = self.ineq_rows
+        rays.moving_bounds = False
+        return rays
 
 
 class _RayData:

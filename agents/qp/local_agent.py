@@ -296,12 +296,15 @@ class LocalAgent:
         m = len(segments)
         updates = [(j, s, v) for j, seg in enumerate(segments) for s, v in seg.updates]
         t = self.rows.size
-        V = np.column_stack([v for _j, _s, v in updates]) if updates else np.zeros((t, 0))
+        # np.array of the lists, not np.vstack: the same arrays without the Python layers of
+        # vstack, a tenth of an answer of a small agent.
+        V = np.ascontiguousarray(np.array([v for _j, _s, v in updates], dtype=float)
+                                 .reshape(-1, t).T) if updates else np.zeros((t, 0))
         return DualTrace(
             agent=self.name, rows=self.rows,
             t=np.array([seg.t0 for seg in segments]),
-            coupling=np.vstack([seg.coupling0 for seg in segments]).reshape(m, t),
-            rate=np.vstack([seg.coupling_rate for seg in segments]).reshape(m, t),
+            coupling=np.array([seg.coupling0 for seg in segments], dtype=float).reshape(m, t),
+            rate=np.array([seg.coupling_rate for seg in segments], dtype=float).reshape(m, t),
             value=np.array([seg.value0 + self._prox_constant for seg in segments]),
             V=V, sign=np.array([s for _j, s, _v in updates]),
             segment=np.array([j for j, _s, _v in updates], dtype=np.int64),

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["DENSE_OPERATORS", "LocalQP", "SingularActiveSetError"]
+__all__ = ["DENSE_OPERATORS", "DENSE_PRODUCTS", "LocalQP", "SingularActiveSetError"]
 
 #: Problems with at most this many variables keep dense copies of their operators and
 #: take the numpy kinks, the reference the tests check the compiled ones against. None
@@ -17,6 +17,10 @@ __all__ = ["DENSE_OPERATORS", "LocalQP", "SingularActiveSetError"]
 #: kinks' time on dense operators at every size measured (random QPs of 4 to 140
 #: variables per agent, the same rounds), where this bound was 150 before.
 DENSE_OPERATORS = 0
+#: Problems with at most this many variables multiply by dense copies of their operators
+#: in the Python parts of a kink (the compiled kinks read the sparse ones): a sparse
+#: product costs scipy several microseconds of dispatch, many times its work there.
+DENSE_PRODUCTS = 150
 
 
 class SingularActiveSetError(Exception):
@@ -65,6 +69,8 @@ class LocalQP:
         #: kinks; the others are sparse, with the compiled kinks of
         #: :mod:`agents.qp.kink_kernels`.
         self.dense = n <= DENSE_OPERATORS
+        #: Dense copies of the operators for the products outside the compiled kernels.
+        self.dense_products = self.dense or n <= DENSE_PRODUCTS
         self.p, self.m = Aeq.shape[0], A.shape[0]
         self.G = sp.vstack([Aeq, A], format="csr") if self.p + self.m else sp.csr_matrix((0, n))
         # Canonical storage: scipy sorts and merges entries in place on first use of some
@@ -90,7 +96,7 @@ class LocalQP:
         self.set_hessian(H)
         # Operators of the numpy kinks' hot paths: dense, where the overhead of a sparse
         # product (about 10 us) is many times its work.
-        dense = self.dense
+        dense = self.dense_products
         self.Gm = self.G.toarray() if dense else self.G
         self.GTm = self.GT.toarray() if dense else self.GT
         self.Mm = self.M.toarray() if dense else self.M
@@ -104,7 +110,7 @@ class LocalQP:
         self.H = sp.csr_matrix(H, dtype=float)
         #: ``max |diag H|`` (floored above zero): the curvature scale of the dependence test.
         self.h_diag_max = max(float(np.max(np.abs(self.H.diagonal()), initial=0.0)), 1e-300)
-        self.Hm = self.H.toarray() if self.dense else self.H
+        self.Hm = self.H.toarray() if self.dense_products else self.H
         Hc = self.H.tocoo()
         self._H_coo = (Hc.row.astype(np.int64), Hc.col.astype(np.int64), Hc.data)
         self._stack_operators()
@@ -113,10 +119,11 @@ class LocalQP:
         # One product instead of several: a sparse product costs scipy about 6 us of
         # dispatch before its few microseconds of work, and a homotopy makes several per
         # kink with the same vector.
-        n, dense = self.n, self.dense
+        n, dense = self.n, self.dense_products
         C = sp.vstack([sp.identity(n, format="csr"), self.G], format="csr")
         images = sp.vstack([C, self.M, self.H], format="csr")
         self.Cm = C.toarray() if dense else C
+        self._images_csr = images
         self._images = images.toarray() if dense else images
 
     def with_hessian(self, H: sp.spmatrix) -> LocalQP:
@@ -143,9 +150,9 @@ class LocalQP:
         return self.Cm @ x
 
     @property
-    def images_operator(self) -> sp.csr_matrix | np.ndarray:
-        """The stacked operator ``[C; M; H]`` of :meth:`images`."""
-        return self._images
+    def images_operator(self) -> sp.csr_matrix:
+        """The stacked operator ``[C; M; H]`` of :meth:`images` (sparse, for the kernels)."""
+        return self._images_csr
 
     def images(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(C x, M x, H x)`` from one product."""

@@ -36,6 +36,7 @@ from scipy.sparse.csgraph import maximum_bipartite_matching
 from agents.qp.errors import AgentError
 from agents.qp.homotopy import (
     ActiveSetState,
+    FixedBounds,
     HomotopyError,
     PathSegment,
     follow,
@@ -109,6 +110,7 @@ class PathSolver:
         self.g: np.ndarray | None = None
         self.bl = qp.bl.copy()
         self.bu = qp.bu.copy()
+        self._fixed: FixedBounds | None = None
         self.stats = PathStats()
         self._ipm = None
         self._tight_certificates = False  # PIQP's infeasibility certificates at 1e-12
@@ -123,7 +125,15 @@ class PathSolver:
         """New row bounds (same finite pattern); the next :meth:`move` starts from the last set."""
         self.bl = np.asarray(bl, dtype=float).copy()
         self.bu = np.asarray(bu, dtype=float).copy()
+        self._fixed = None
         self.g = None  # the state is no longer known optimal
+
+    def _fixed_bounds(self) -> FixedBounds:
+        """The current bounds prepared for the ratio tests of rays and cost moves."""
+        fixed = self._fixed
+        if fixed is None or fixed.bl is not self.bl or fixed.bu is not self.bu:
+            fixed = self._fixed = FixedBounds(self.qp, self.bl, self.bu)
+        return fixed
 
     def suggest(self, active: np.ndarray, upper: np.ndarray,
                 *alternatives: tuple[np.ndarray, np.ndarray], budget: int | None = None
@@ -176,7 +186,8 @@ class PathSolver:
             zero = np.zeros(self.qp.n_rows)
             try:
                 state, _segments, _t, changes = follow(self.state, self.g, g - self.g, self.bl,
-                                                       zero, self.bu, zero, 1.0)
+                                                       zero, self.bu, zero, 1.0,
+                                                       fixed=self._fixed_bounds())
                 self._accept(state, g)
                 return changes
             except (HomotopyError, SingularActiveSetError) as err:
@@ -313,7 +324,8 @@ class PathSolver:
                 state, segments, t, _changes = follow(self.state, self.g, dg, self.bl, zero,
                                                       self.bu, zero, t_end, record=True,
                                                       max_changes=max_changes,
-                                                      stop_slope=stop_slope)
+                                                      stop_slope=stop_slope,
+                                                      fixed=self._fixed_bounds())
         except (HomotopyError, SingularActiveSetError) as err:
             self.stats.failures.append(f"trace: {err}")
             raise AgentError(self.name, "solver", f"homotopy along the ray failed: {err}") \
