@@ -198,8 +198,22 @@ BAD_NUMBERS = [
 ]
 
 
-@pytest.mark.parametrize(("argv", "flag"), BAD_NUMBERS, ids=[" ".join(a) for a, _ in BAD_NUMBERS])
-def test_bad_numbers_are_refused_by_the_parser(argv, flag, capsys):
+BAD_BUS_FLAGS = [
+    (["router", "--listen", "bogus"], "--listen"),
+    (["router", "--listen", "tcp/127.0.0.1:99999"], "--listen"),
+    (["router", "--connect", "tcp/:7447"], "--connect"),
+    (["router", "--config", "/nonexistent/zenoh.json5"], "--config"),
+    (["coordinator", "--deployment", "d", "--connect", "tcp/localhost"], "--connect"),
+    (["agent", "--id", "s0", "--listen", "http/127.0.0.1:80"], "--listen"),
+    (["submit", "--status", "--connect", "tcp/localhost:7447x"], "--connect"),
+    (["submit", "--status", "--config", "/"], "--config"),
+    (["nodes", "list", "--connect", "udp"], "--connect"),
+]
+
+
+@pytest.mark.parametrize(("argv", "flag"), BAD_NUMBERS + BAD_BUS_FLAGS,
+                         ids=[" ".join(a) for a, _ in BAD_NUMBERS + BAD_BUS_FLAGS])
+def test_bad_flags_are_refused_by_the_parser(argv, flag, capsys):
     from paracoord.cli import build_parser
 
     with pytest.raises(SystemExit) as info:
@@ -256,30 +270,6 @@ def test_number_types_draw_their_lines():
             fn(text)
 
 
-BAD_BUS_FLAGS = [
-    (["router", "--listen", "bogus"], "--listen"),
-    (["router", "--listen", "tcp/127.0.0.1:99999"], "--listen"),
-    (["router", "--connect", "tcp/:7447"], "--connect"),
-    (["router", "--config", "/nonexistent/zenoh.json5"], "--config"),
-    (["coordinator", "--deployment", "d", "--connect", "tcp/localhost"], "--connect"),
-    (["agent", "--id", "s0", "--listen", "http/127.0.0.1:80"], "--listen"),
-    (["submit", "--status", "--connect", "tcp/localhost:7447x"], "--connect"),
-    (["submit", "--status", "--config", "/"], "--config"),
-    (["nodes", "list", "--connect", "udp"], "--connect"),
-]
-
-
-@pytest.mark.parametrize(("argv", "flag"), BAD_BUS_FLAGS,
-                         ids=[" ".join(a) for a, _ in BAD_BUS_FLAGS])
-def test_bad_endpoints_and_config_files_are_refused_by_the_parser(argv, flag, capsys):
-    from paracoord.cli import build_parser
-
-    with pytest.raises(SystemExit) as info:
-        build_parser().parse_args(argv)
-    assert info.value.code == 2
-    err = capsys.readouterr().err
-    assert f"argument {flag}" in err, err
-    assert "Traceback" not in err
 
 
 @pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1:7447", "tcp/0.0.0.0:0", "tls/router:7448",
