@@ -270,8 +270,6 @@ def test_number_types_draw_their_lines():
             fn(text)
 
 
-
-
 @pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1:7447", "tcp/0.0.0.0:0", "tls/router:7448",
                                       "tcp/[::1]:7447", "udp/10.0.0.1:7447?iface=eth0",
                                       "unixsock-stream//tmp/zenoh.sock", "quic/h:1#x=y"])
