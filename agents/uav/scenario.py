@@ -25,6 +25,7 @@ import numpy as np
 from agents.uav.geometry import Tetra, obstacle, point_tetra_distance, safety_area
 from agents.uav.hybrid import HybridParams
 from agents.uav.potential import PotentialParams
+from agents.uav.scenario_file import validate_scenario
 from plants.quadcopter import T_S
 
 __all__ = ["SCENARIOS", "Obstacle", "Scenario", "Vehicle", "indices", "load", "safety_report"]
@@ -116,7 +117,8 @@ def load(name_or_path: str) -> Scenario:
     Raises
     ------
     ValueError
-        Unknown name or malformed file (one clear line).
+        Unknown name, or a file that is malformed or out of range
+        (:mod:`agents.uav.scenario_file`): one clear line.
     """
     if name_or_path in SCENARIOS:
         text = resources.files("agents.uav").joinpath(f"scenarios/{name_or_path}.json").read_text()
@@ -128,6 +130,10 @@ def load(name_or_path: str) -> Scenario:
         text = path.read_text()
     try:
         d = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"scenario {name_or_path!r}: not JSON ({exc})") from None
+    validate_scenario(d, name_or_path)
+    try:
         grow = float(d.get("safety_grow", 0.75))
         margin = float(d.get("planner_margin", 0.0))
         obstacles = tuple(
@@ -159,18 +165,14 @@ def load(name_or_path: str) -> Scenario:
     except (KeyError, TypeError, json.JSONDecodeError) as exc:
         raise ValueError(f"scenario {name_or_path!r}: malformed ({type(exc).__name__}: {exc})"
                          ) from None
-    if vehicles[0].target is None or any(v.leader is None or v.offset is None
-                                         for v in vehicles[1:]):
-        raise ValueError(f"scenario {name_or_path!r}: the first vehicle needs a target, the "
-                         "others a leader and an offset")
-    if sc.follower_prediction not in ("hold", "constant_velocity"):
-        raise ValueError(f"scenario {name_or_path!r}: follower_prediction must be 'hold' or "
-                         "'constant_velocity'")
-    if sc.central_formation not in ("predicted", "reference"):
-        raise ValueError(f"scenario {name_or_path!r}: central_formation must be 'predicted' or "
-                         "'reference'")
     if abs(sc.steps_per_plan * T_S - sc.T_hyb) > 1e-9:
         raise ValueError(f"scenario {name_or_path!r}: T_hyb must be a multiple of T_s = 1/14 s")
+    points = [(f"vehicle {v.name!r} starts", v.start) for v in sc.vehicles]
+    points.append((f"the target of {sc.vehicles[0].name!r} lies", sc.vehicles[0].target))
+    for what, point in points:
+        for i, o in enumerate(sc.obstacles):
+            if point_tetra_distance(point, o.tetra) <= 0.0:
+                raise ValueError(f"scenario {name_or_path!r}: {what} inside obstacle #{i}")
     return sc
 
 
