@@ -12,6 +12,7 @@ lock-step run is deterministic, and the same nodes run as processes over Zenoh.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -31,6 +32,15 @@ SUMMARY = Topic("demo/summary", Vector, TELEMETRY)
 DEMO_PERIODS = {"signal": 0.25, "smoother": 1.0, "monitor": 1.5}
 
 
+def _number(node: str, field: str, value: object, low: float, high: float) -> float:
+    """``value`` as a finite number in ``[low, high]`` (a node parameter from JSON)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) \
+            or not (math.isfinite(value) and low <= value <= high):
+        raise ValueError(f"node {node!r}: {field} must be a number in [{low:g}, {high:g}], "
+                         f"got {value!r}")
+    return float(value)
+
+
 class SignalSource(Node):
     """A noisy sine ``sin(2 pi t / 10) + N(0, noise^2)`` sampled every ``period_s``."""
 
@@ -39,8 +49,10 @@ class SignalSource(Node):
     def __init__(self, name: str = "signal", period_s: float = 0.25, seed: int = 0,
                  noise: float = 0.05) -> None:
         super().__init__(name, period_s, outputs={"signal": SIGNAL})
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ValueError(f"node {name!r}: seed must be an integer >= 0, got {seed!r}")
         self.seed = seed
-        self.noise = noise
+        self.noise = _number(name, "noise", noise, 0.0, math.inf)
         self._rng = np.random.default_rng(seed)
 
     def start(self, t: float) -> None:
@@ -60,7 +72,7 @@ class Smoother(Node):
                  phase_s: float = 0.0) -> None:
         super().__init__(name, period_s, phase_s, inputs={"signal": SIGNAL},
                          outputs={"smooth": SMOOTH})
-        self.gain = gain
+        self.gain = _number(name, "gain", gain, 0.0, 1.0)
         self._y = 0.0
 
     def start(self, t: float) -> None:

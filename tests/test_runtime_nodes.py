@@ -15,7 +15,7 @@ from protocol.qos import STATE
 from protocol.samples import Sample, Vector, encode_sample
 from protocol.status import Heartbeat
 from runtime.clock import SimulatedClock, WallClock
-from runtime.examples import DEMO_PERIODS, SignalSource, Smoother, demo_nodes
+from runtime.examples import DEMO_PERIODS, SignalSource, Smoother, demo_nodes, make_node
 from runtime.host import NodeHost
 from runtime.lockstep import LockstepRunner
 from runtime.node import Inputs, Node, NodeError, Topic
@@ -141,6 +141,22 @@ def test_node_declarations_are_checked(kwargs, match):
         Smoother(**kwargs)
     with pytest.raises(NodeError, match="unknown node kind"):
         type("Robot", (Smoother,), {"kind": "robot"})()
+
+
+@pytest.mark.parametrize("role, params, match", [
+    ("smoother", {"gain": "x"}, "gain must be a number in"),
+    ("smoother", {"gain": 1.5}, "gain must be a number in"),
+    ("smoother", {"gain": float("nan")}, "gain must be a number in"),
+    ("signal", {"noise": -0.1}, "noise must be a number in"),
+    ("signal", {"seed": 1.5}, "seed must be an integer"),
+    ("signal", {"seed": True}, "seed must be an integer"),
+])
+def test_the_demo_factory_checks_its_parameters(role, params, match):
+    # The factory behind `paracoord node runtime.examples:make_node --params JSON`: a bad
+    # value is refused when the node is made, not at its first step.
+    with pytest.raises(ValueError, match=match):
+        make_node(role, **params)
+    assert make_node(role).name == role
 
 
 def test_three_processes_over_zenoh_in_wall_time():
