@@ -72,12 +72,24 @@ def test_simulate_json_out_file_and_plots(tmp_path, capsys):
         (["simulate", "--controller", "hinone", "--gain", "report-negated"], "not Schur"),
         (["formulations", "--only", "nope"], "--only"),
         (["formulations", "--p2", "0.5"], "--p2"),
+        (["simulate", "--controller", "dhimpc", "--Ni", "51,32"], "--Ni"),
+        (["simulate", "--controller", "dhimpc", "--Ni", "51,0,25"], "--Ni"),
     ],
 )
 def test_bad_input_one_line_exit_2(argv, needle, capsys):
     code, _, err = _run(argv, capsys)
     assert code == 2
     assert needle in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+@pytest.mark.parametrize("periods", ["51,25,32", "40,40,40"])
+def test_ni_gives_each_subsystem_its_period_in_order(periods, capsys):
+    # --Ni once went through the parser of --N lists, which sorts and merges its values:
+    # 51,32,25 ran as 25,32,51, and 40,40,40 was refused as one value.
+    code, out, _ = _run(["simulate", "--controller", "dhimpc", "--Ni", periods, "--t-end", "10",
+                         "--json"], capsys)
+    assert code == 0, out
+    assert json.loads(out)["N"] == [int(v) for v in periods.split(",")]
 
 
 def test_bad_input_json_error_object(capsys):

@@ -63,6 +63,18 @@ def _int_list(text: str, option: str) -> list[int]:
     return sorted(set(values))
 
 
+def _periods(text: str) -> tuple[int, int, int]:
+    """``--Ni N1,N2,N3``: the three subsystems' periods, in this order."""
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        values = tuple(int(p) for p in parts)
+    except ValueError:
+        values = ()
+    if len(values) != 3 or min(values) < 1:
+        raise UsageError(f"--Ni: expected three positive integers N1,N2,N3, got {text!r}")
+    return values  # type: ignore[return-value]
+
+
 def _float_list(text: str, option: str) -> list[float]:
     try:
         values = [float(v) for v in text.split(",") if v.strip()]
@@ -331,9 +343,7 @@ def _simulate(args: argparse.Namespace) -> int:
             raise UsageError(f"--controller: expected one of {', '.join(CONTROLLERS)}, got {c!r}")
     scenario_name = args.scenario or ("section3" if "dhimpc" in controllers else "section2")
     scenario = SCENARIOS[scenario_name]
-    N_sub = tuple(_int_list(args.Ni, "--Ni")) if args.Ni else None
-    if N_sub is not None and len(N_sub) != 3:
-        raise UsageError(f"--Ni: expected three values N1,N2,N3, got {args.Ni!r}")
+    N_sub = _periods(args.Ni) if args.Ni else None
     if args.out and not args.out.endswith((".npz", ".json")):
         raise UsageError(f"--out: expected a file name ending in .npz or .json, got {args.out!r}")
     setup = make_setup(scenario, gain=args.gain, timing=args.timing, N=args.N, N_sub=N_sub,
