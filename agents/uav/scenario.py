@@ -107,8 +107,8 @@ class Scenario:
         return round(self.T_hyb / T_S)
 
 
-def _vec(d: dict[str, Any], key: str) -> np.ndarray | None:
-    return None if d.get(key) is None else np.asarray(d[key], dtype=float)
+def _vec(point: list[float] | None) -> np.ndarray | None:
+    return None if point is None else np.asarray(point, dtype=float)
 
 
 def load(name_or_path: str) -> Scenario:
@@ -132,39 +132,27 @@ def load(name_or_path: str) -> Scenario:
         d = json.loads(text)
     except json.JSONDecodeError as exc:
         raise ValueError(f"scenario {name_or_path!r}: not JSON ({exc})") from None
-    validate_scenario(d, name_or_path)
-    try:
-        grow = float(d.get("safety_grow", 0.75))
-        margin = float(d.get("planner_margin", 0.0))
-        obstacles = tuple(
-            Obstacle(corner=np.asarray(o["corner"], dtype=float), k=float(o["k"]),
-                     sphere_radius=float(o.get("sphere_radius", 2.5)),
-                     tetra=obstacle(o["corner"], float(o["k"])),
-                     safety=safety_area(o["corner"], float(o["k"]), grow),
-                     planned=obstacle(o["corner"], float(o["k"])).inflated(margin))
-            for o in d["obstacles"])
-        vehicles = tuple(
-            Vehicle(name=str(v["name"]), start=np.asarray(v["start"], dtype=float),
-                    takeoff=float(v.get("takeoff", 0.0)), target=_vec(v, "target"),
-                    leader=v.get("leader"), offset=_vec(v, "offset"))
-            for v in d["vehicles"])
-        pot = dict(d.get("potential", {}))
-        z_max = float(pot.pop("z_max", np.inf))
-        sc = Scenario(name=str(d["name"]), duration=float(d["duration"]),
-                      T_hyb=float(d["T_hyb"]), hybrid=HybridParams(**d["hybrid"]),
-                      central=HybridParams(**{**d["hybrid"], **d.get("central", {})}),
-                      vehicles=vehicles, obstacles=obstacles,
-                      vehicle_radius=float(d["vehicle_radius"]),
-                      body_radius=float(d["body_radius"]),
-                      neighbour_speed=float(d["neighbour_speed"]),
-                      indices_from=float(d.get("indices_from", 25.0)),
-                      potential=PotentialParams(**pot), z_max_potential=z_max,
-                      follower_prediction=str(d.get("follower_prediction", "hold")),
-                      central_formation=str(d.get("central_formation", "predicted")),
-                      description=str(d.get("description", "")))
-    except (KeyError, TypeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"scenario {name_or_path!r}: malformed ({type(exc).__name__}: {exc})"
-                         ) from None
+    doc = validate_scenario(d, name_or_path)
+    obstacles = tuple(
+        Obstacle(corner=np.asarray(o.corner, dtype=float), k=o.k, sphere_radius=o.sphere_radius,
+                 tetra=obstacle(o.corner, o.k), safety=safety_area(o.corner, o.k, doc.safety_grow),
+                 planned=obstacle(o.corner, o.k).inflated(doc.planner_margin))
+        for o in doc.obstacles)
+    vehicles = tuple(
+        Vehicle(name=v.name, start=np.asarray(v.start, dtype=float), takeoff=v.takeoff,
+                target=_vec(v.target), leader=v.leader, offset=_vec(v.offset))
+        for v in doc.vehicles)
+    hybrid = doc.hybrid.model_dump()
+    potential = doc.potential.model_dump()
+    z_max = potential.pop("z_max")
+    sc = Scenario(name=doc.name, duration=doc.duration, T_hyb=doc.T_hyb,
+                  hybrid=HybridParams(**hybrid), central=HybridParams(**{**hybrid, **doc.central}),
+                  vehicles=vehicles, obstacles=obstacles, vehicle_radius=doc.vehicle_radius,
+                  body_radius=doc.body_radius, neighbour_speed=doc.neighbour_speed,
+                  indices_from=doc.indices_from, potential=PotentialParams(**potential),
+                  z_max_potential=np.inf if z_max is None else z_max,
+                  follower_prediction=doc.follower_prediction,
+                  central_formation=doc.central_formation, description=doc.description)
     if abs(sc.steps_per_plan * T_S - sc.T_hyb) > 1e-9:
         raise ValueError(f"scenario {name_or_path!r}: T_hyb must be a multiple of T_s = 1/14 s")
     points = [(f"vehicle {v.name!r} starts", v.start) for v in sc.vehicles]
