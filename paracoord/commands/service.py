@@ -17,7 +17,6 @@ from typing import Any
 
 from paracoord.cli_args import positive_float, positive_int
 from protocol import keys
-from protocol.bus.zenoh_bus import zenoh_config_file, zenoh_endpoint
 
 __all__ = ["guard", "register"]
 
@@ -186,19 +185,12 @@ def register(subparsers: Any) -> None:
     p = subparsers.add_parser("router", help="Run a Zenoh router (no zenohd needed).",
                               description="A Zenoh session in router mode, multicast "
                               "scouting off, explicit listen endpoints.")
-    p.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
-                   type=zenoh_endpoint, help="Listen endpoint (repeatable; default "
-                   "tcp/127.0.0.1:7447; use tcp/0.0.0.0:7447 for multi-host).")
-    p.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
-                   type=zenoh_endpoint, help="Other router to connect to (repeatable).")
-    p.add_argument("--config", "-c", default=None, metavar="FILE", type=zenoh_config_file,
-                   help="A Zenoh JSON5 configuration file (e.g. docker/zenoh-router.json5).")
-    p.add_argument("--no-multicast-scouting", dest="multicast_scouting", action="store_false",
-                   default=False, help="Disable multicast scouting (the default).")
-    p.add_argument("--multicast-scouting", dest="multicast_scouting", action="store_true",
-                   help="Enable multicast scouting.")
-    p.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
-                   help="Extra Zenoh setting (repeatable).")
+    add_zenoh_arguments(
+        p, modes=(),
+        listen_help="Listen endpoint (repeatable; default tcp/127.0.0.1:7447; use "
+        "tcp/0.0.0.0:7447 for multi-host).",
+        connect_help="Other router to connect to (repeatable).",
+        config_help="A Zenoh JSON5 configuration file (e.g. docker/zenoh-router.json5).")
     p.add_argument("--deployment", "-d", default=None,
                    help="Declare the router alive in this deployment.")
     add_runtime_arguments(p)

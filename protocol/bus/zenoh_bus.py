@@ -178,21 +178,24 @@ def zenoh_message(exc: BaseException) -> str:
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser, default_mode: str = "client",
-                        modes: Sequence[str] = ("peer", "client")) -> None:
-    """Add the zenoh-python examples' connection flags to ``parser``."""
+                        modes: Sequence[str] = ("peer", "client"), *,
+                        listen_help: str = "Endpoint to listen on (repeatable).",
+                        connect_help: str = "Endpoint to connect to, e.g. tcp/127.0.0.1:7447 "
+                        "(repeatable).",
+                        config_help: str = "A Zenoh JSON5 configuration file.") -> None:
+    """Add the zenoh-python examples' connection flags to ``parser`` (``--mode`` only when
+    there are ``modes`` to choose from: a router has none)."""
     group = parser.add_argument_group("zenoh")
-    group.add_argument("--mode", "-m", dest="mode", choices=list(modes), default=default_mode,
-                       help=f"Zenoh session mode (default {default_mode}).")
+    if modes:
+        group.add_argument("--mode", "-m", dest="mode", choices=list(modes),
+                           default=default_mode,
+                           help=f"Zenoh session mode (default {default_mode}).")
     group.add_argument("--connect", "-e", dest="connect", metavar="ENDPOINT", action="append",
-                       type=zenoh_endpoint, default=None,
-                       help="Endpoint to connect to, e.g. tcp/127.0.0.1:7447 "
-                       "(repeatable).")
+                       type=zenoh_endpoint, default=None, help=connect_help)
     group.add_argument("--listen", "-l", dest="listen", metavar="ENDPOINT", action="append",
-                       type=zenoh_endpoint, default=None,
-                       help="Endpoint to listen on (repeatable).")
+                       type=zenoh_endpoint, default=None, help=listen_help)
     group.add_argument("--config", "-c", dest="config", metavar="FILE", default=None,
-                       type=zenoh_config_file,
-                       help="A Zenoh JSON5 configuration file.")
+                       type=zenoh_config_file, help=config_help)
     group.add_argument("--no-multicast-scouting", dest="multicast_scouting",
                        action="store_false", default=False,
                        help="Disable multicast scouting (the default here).")
