@@ -309,9 +309,12 @@ def _solve_proxsuite(qp: StackedQP, tol: float, max_iter: int) -> _Raw:
         # its preconditioner.  Confirm with a tight infeasibility tolerance,
         # which never triggers falsely but rarely triggers at all: if that run
         # converges the verdict was wrong; if it runs out of iterations the
-        # verdict stands.
+        # verdict stands.  The confirming run keeps the preconditioner: without it
+        # ProxQP 0.8 never returned from its fifth outer iteration on a zero-Hessian
+        # instance (random_problem(6, 28, 1, seed=155, kind="zero_hessian"), whatever
+        # its inner-iteration limit).
         check = _proxsuite_once(qp, tol, min(max_iter, _PROXQP_CONFIRM_ITER),
-                                precondition=False, eps_inf=max(tol, 1e-12))
+                                precondition=True, eps_inf=max(tol, 1e-12))
         if check.status == "optimal":
             check.iterations += raw.iterations
             check.solver_time_s += raw.solver_time_s
