@@ -25,11 +25,16 @@ def oracle(problem: CoupledProblem, large: bool = False) -> SolveResult:
     constraints) the interior-point solvers stop with x errors around 1e-5
     although their objective is accurate to 1e-10. For large instances
     (``large=True``, thousands of variables) proxsuite is too slow at this
-    tolerance, and PIQP is cross-checked against Clarabel instead. When the two
+    tolerance, and where a Hessian is singular (x not unique) it may never return:
+    then PIQP is cross-checked against Clarabel instead. When the two
     disagree on the status (also when proxsuite stops at its iteration budget
     without a verdict), a third solver decides by majority.
     """
-    if large:
+    # ProxQP 0.8 can loop forever inside one solve when a Hessian is singular, whatever its
+    # iteration limits: random_problem(5, 23, 5, seed=8565, kind="zero_hessian") with its
+    # preconditioner, seed 155 without. x is not unique there, so PIQP and Clarabel decide.
+    singular = not large and any(_singular(as_dense(s.H)) for s in problem.subproblems)
+    if large or singular:
         reference = solve_centralized(problem, solver="piqp", tol=1e-10)
         other = solve_centralized(problem, solver="clarabel", tol=1e-10)
     else:
@@ -37,6 +42,8 @@ def oracle(problem: CoupledProblem, large: bool = False) -> SolveResult:
                                       max_iter=_PROXSUITE_ITERATIONS)
         other = solve_centralized(problem, solver="piqp", tol=1e-10)
     if other.status != reference.status:
+        assert not singular, ("PIQP and Clarabel disagree on a singular-Hessian instance",
+                              reference.status, other.status)
         # A third solver decides: proxsuite at 1e-11 once called a feasible PSD instance
         # (PIQP and Clarabel optimal, at the same objective) primal infeasible.
         third = solve_centralized(problem, solver="proxsuite", tol=1e-9) if large \
@@ -47,6 +54,13 @@ def oracle(problem: CoupledProblem, large: bool = False) -> SolveResult:
     if reference.status == "optimal":
         assert abs(other.objective - reference.objective) <= 1e-7 * (1 + abs(other.objective))
     return reference
+
+
+def _singular(H: np.ndarray) -> bool:
+    """Whether the symmetric ``H`` is singular (to rounding)."""
+    if H.size == 0:
+        return False
+    return float(np.linalg.eigvalsh(H).min()) <= 1e-12 * max(1.0, float(np.abs(H).max()))
 
 
 def max_local_violation(problem: CoupledProblem, xs: list[np.ndarray]) -> float:

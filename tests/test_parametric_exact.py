@@ -38,8 +38,10 @@ def _solve(problem):
 @example(subsystems=5, size=5, coupling=8, seed=5, kind="mixed")
 # proxsuite at 1e-11 never converges here (minutes): PIQP and Clarabel decide.
 @example(subsystems=8, size=27, coupling=3, seed=405, kind="zero_hessian")
-# proxsuite's infeasibility check, run without its preconditioner, never returned.
+# proxsuite never returned (without its preconditioner here, with it on the next): the
+# oracle leaves singular Hessians to PIQP and Clarabel.
 @example(subsystems=6, size=28, coupling=1, seed=155, kind="zero_hessian")
+@example(subsystems=5, size=23, coupling=5, seed=8565, kind="zero_hessian")
 def test_parametric_matches_centralized(subsystems, size, coupling, seed, kind):
     problem = random_problem(subsystems, size, coupling, seed=seed, kind=kind)
     reference = oracle(problem)
