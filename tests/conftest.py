@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import os
-
 from hypothesis import HealthCheck, Phase, settings
 
-from tests.hypothesis_budget import hunt_examples
+from tests.hypothesis_budget import derandomized, hunt_examples
 
 settings.register_profile(
     "ci",
@@ -15,7 +13,7 @@ settings.register_profile(
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
     # Fixed examples for CI; PARACOORD_HYPOTHESIS_DERANDOMIZE=0 draws new ones each run
     # (with --hypothesis-seed to repeat one) for longer bug hunts.
-    derandomize=os.environ.get("PARACOORD_HYPOTHESIS_DERANDOMIZE", "1") != "0",
+    derandomize=derandomized(),
     print_blob=True,
     # Shrinking random QPs can take minutes; the failing example is printed unshrunk.
     phases=(Phase.explicit, Phase.reuse, Phase.generate),

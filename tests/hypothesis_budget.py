@@ -13,6 +13,11 @@ def hunt_examples() -> int:
     return int(os.environ.get("PARACOORD_HYPOTHESIS_EXAMPLES", str(CI_EXAMPLES)))
 
 
+def derandomized() -> bool:
+    """Fixed examples (CI) unless ``PARACOORD_HYPOTHESIS_DERANDOMIZE=0`` asks for new ones."""
+    return os.environ.get("PARACOORD_HYPOTHESIS_DERANDOMIZE", "1") != "0"
+
+
 def examples(ci_count: int) -> int:
     """A test's own count ``ci_count`` in CI, scaled like the others in a bug hunt.
 

@@ -11,8 +11,6 @@ the coordinator accepts is solved to the independent optimum or refused clearly.
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -49,11 +47,12 @@ from protocol.messages import (
 )
 from protocol.samples import Sample, decode_sample, encode_sample
 from protocol.status import Heartbeat
+from tests.hypothesis_budget import derandomized
 
 pytestmark = pytest.mark.timeout(900)
 
 FUZZ = settings(deadline=None, database=None,
-                derandomize=os.environ.get("PARACOORD_HYPOTHESIS_DERANDOMIZE", "1") != "0",
+                derandomize=derandomized(),
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 
 # The counts add up to 10,000 messages.

@@ -130,10 +130,9 @@ class PathSolver:
 
     def _fixed_bounds(self) -> FixedBounds:
         """The current bounds prepared for the ratio tests of rays and cost moves."""
-        fixed = self._fixed
-        if fixed is None or fixed.bl is not self.bl or fixed.bu is not self.bu:
-            fixed = self._fixed = FixedBounds(self.qp, self.bl, self.bu)
-        return fixed
+        if self._fixed is None:  # reset by set_bounds
+            self._fixed = FixedBounds(self.qp, self.bl, self.bu)
+        return self._fixed
 
     def suggest(self, active: np.ndarray, upper: np.ndarray,
                 *alternatives: tuple[np.ndarray, np.ndarray], budget: int | None = None
