@@ -119,6 +119,36 @@ def test_solvers_agree(kind: str, seed: int) -> None:
         np.testing.assert_allclose(r.lam, lam_ref, atol=1e-3, err_msg=solver)
 
 
+@pytest.mark.timeout(30, method="thread")  # a hang inside the C++ solve ignores SIGALRM
+@pytest.mark.parametrize(("shape", "seed"), [((5, 23, 5), 8565), ((6, 28, 1), 155)])
+def test_proxsuite_on_zero_hessian_instances_agrees_with_piqp(
+    shape: tuple[int, int, int], seed: int
+) -> None:
+    # ProxQP's sparse back end never returned on the first instance and called the
+    # second one infeasible: small problems go to its dense back end.
+    p = random_problem(*shape, seed=seed, kind="zero_hessian")
+    ref = solve_centralized(p, "piqp", tol=1e-10)
+    r = solve_centralized(p, "proxsuite")
+    assert ref.status == "optimal" and r.status == "optimal", (r.status, r.message)
+    assert abs(r.objective - ref.objective) <= 1e-8 * max(1.0, abs(ref.objective))
+    assert r.coupling_residual < 1e-8
+
+
+@pytest.mark.parametrize("dense_entries", [0, 10**9])
+def test_proxsuite_sparse_and_dense_back_ends_agree(
+    dense_entries: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import coordinator.baselines.centralized as centralized
+
+    monkeypatch.setattr(centralized, "_PROXQP_DENSE_ENTRIES", dense_entries)
+    p = random_problem(5, 6, 4, seed=2, kind="generic")
+    ref = solve_centralized(p, "piqp", tol=1e-10)
+    r = solve_centralized(p, "proxsuite")
+    assert r.status == "optimal", r.message
+    assert abs(r.objective - ref.objective) <= 1e-7 * max(1.0, abs(ref.objective))
+    np.testing.assert_allclose(np.concatenate(r.x), np.concatenate(ref.x), atol=1e-5)
+
+
 @pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("kind", INFEASIBLE_KINDS)
 @pytest.mark.parametrize("seed", [0, 3])

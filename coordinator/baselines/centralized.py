@@ -43,6 +43,12 @@ _BIG = 1e20
 # problems converge in well under 100 iterations).
 _PROXQP_EPS_INF = 1e-4
 _PROXQP_CONFIRM_ITER = 1000
+# Largest problem (entries of the dense H, A and C together) handed to ProxQP's
+# dense back end: 32 MB of matrices.  The sparse back end never returned on
+# small zero-Hessian instances that the dense one solves in tens of iterations
+# (ProxQP 0.8; random_problem(5, 23, 5, seed=8565, kind="zero_hessian")), and
+# ProxQP's authors recommend the dense one for small or dense problems.
+_PROXQP_DENSE_ENTRIES = 4_000_000
 
 
 @dataclass(frozen=True)
@@ -184,7 +190,8 @@ def solve_centralized(
     problem : CoupledProblem
         Problem to solve (assumed valid, see :func:`protocol.validation.validate_problem`).
     solver : {"piqp", "proxsuite", "clarabel"}
-        Back end: PIQP (sparse interior point), ProxQP sparse (proximal ALM)
+        Back end: PIQP (sparse interior point), ProxQP (proximal ALM; dense
+        back end for small problems, sparse otherwise)
         or Clarabel (interior point).
     tol : float
         Absolute and relative feasibility/optimality tolerance passed to the
@@ -212,8 +219,10 @@ def solve_centralized(
     ProxQP's own infeasibility verdicts are unreliable on degenerate feasible
     problems, so a ``proxsuite`` infeasible/unbounded verdict is re-checked by
     a second run with a tight infeasibility tolerance (at most 1000
-    iterations); the reported time and iterations cover both runs.  Sparse
-    ProxQP also scales poorly (seconds at ~1000 variables with dense local
+    iterations); the reported time and iterations cover both runs.  ProxQP
+    runs its dense back end up to 4e6 matrix entries (H, A and C): its sparse
+    one never returned on some small zero-Hessian instances.  Sparse ProxQP
+    also scales poorly (seconds at ~1000 variables with dense local
     blocks); prefer PIQP or Clarabel for large instances.
     """
     if solver not in SOLVERS:
@@ -331,7 +340,7 @@ def _proxsuite_once(qp: StackedQP, tol: float, max_iter: int, precondition: bool
     from proxsuite import proxqp
 
     n = qp.n_vars
-    # Sparse ProxQP has no box constraints: finite bounds become rows of C.
+    # Finite bounds become rows of C (the sparse back end has no box constraints).
     bounded = np.flatnonzero(np.isfinite(qp.lb) | np.isfinite(qp.ub))
     eye_rows = sp.csc_matrix(
         (np.ones(bounded.size), (np.arange(bounded.size), bounded)), shape=(bounded.size, n)
@@ -340,7 +349,8 @@ def _proxsuite_once(qp: StackedQP, tol: float, max_iter: int, precondition: bool
     lower = np.concatenate([np.full(qp.G.shape[0], -_BIG), _clip(qp.lb[bounded])])
     upper = np.concatenate([qp.h, _clip(qp.ub[bounded])])
     n_eq, n_in = qp.A_eq.shape[0], C.shape[0]
-    solver = proxqp.sparse.QP(n, n_eq, n_in)
+    dense = (n + n_eq + n_in) * n <= _PROXQP_DENSE_ENTRIES
+    solver = (proxqp.dense if dense else proxqp.sparse).QP(n, n_eq, n_in)
     s = solver.settings
     s.eps_abs = tol
     s.eps_rel = 0.0
@@ -353,10 +363,11 @@ def _proxsuite_once(qp: StackedQP, tol: float, max_iter: int, precondition: bool
     s.verbose = False
     s.compute_timings = True
     start = time.perf_counter()
+    matrix = _dense_array if dense else sp.csc_matrix
     solver.init(
-        sp.csc_matrix(qp.P), qp.q,
-        sp.csc_matrix(qp.A_eq) if n_eq else None, qp.b_eq if n_eq else None,
-        C if n_in else None, lower if n_in else None, upper if n_in else None,
+        matrix(qp.P), qp.q,
+        matrix(qp.A_eq) if n_eq else None, qp.b_eq if n_eq else None,
+        matrix(C) if n_in else None, lower if n_in else None, upper if n_in else None,
         compute_preconditioner=precondition,
     )
     solver.solve()
@@ -381,6 +392,10 @@ def _proxsuite_once(qp: StackedQP, tol: float, max_iter: int, precondition: bool
         solver_time_s=float(res.info.run_time) * 1e-6,
         wall_s=wall,
     )
+
+
+def _dense_array(matrix: Any) -> np.ndarray:
+    return matrix.toarray() if sp.issparse(matrix) else np.asarray(matrix, dtype=float)
 
 
 def _solve_clarabel(qp: StackedQP, tol: float, max_iter: int) -> _Raw:
