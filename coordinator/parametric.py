@@ -35,6 +35,8 @@ from coordinator.transport import AgentTransport
 
 #: How far from 1 the last step may be and still count as the (undamped) Newton step.
 _NEWTON_STEP_TOL = 1e-6
+# Factor by which the multiplier size that triggers a certificate request grows after one.
+_DIVERGENCE_GROWTH = 1e3
 
 
 @dataclass(frozen=True)
@@ -93,7 +95,9 @@ class ParametricSettings:
     prox_tol : float
         Centre movement (scaled) below which proximal rounds stop.
     divergence_bound : float
-        ``max|lambda|`` beyond which the dual is declared unbounded (primal infeasible).
+        ``max|lambda|`` beyond which the agents are asked for an infeasibility
+        certificate (support values) whether or not the residual stalls; the bound
+        then grows a thousandfold.
     max_resyncs : int
         Fresh pieces requested when the exact final residual (from the agents'
         primal solutions) is not at rounding level, before giving up.
@@ -223,6 +227,7 @@ class ParametricCoordinator:
         self._shrink = 1.0
         self._farkas_direction: np.ndarray | None = None
         self._certified_size: float | None = None
+        self._divergence_bound = self.settings.divergence_bound
 
     # -- rounds ------------------------------------------------------------------------------
 
@@ -352,10 +357,12 @@ class ParametricCoordinator:
             self._radius = (s.radius_growth if full else 1.0) * max(self._last_step, 1e-300) \
                 if t > 0 else 0.5 * t_end * d_norm
             counters.coordinator_time_s += time.perf_counter() - t0
-            if np.max(np.abs(lam)) > s.divergence_bound:
-                raise _InfeasibleError(
-                    f"coupling multipliers exceed {s.divergence_bound:g}: the dual is "
-                    "unbounded, the coupling constraints cannot be met")
+            if np.max(np.abs(lam)) > self._divergence_bound:
+                # Large multipliers alone prove nothing (a cost of 1e12 per unit of a
+                # coupled flow gives multipliers of that size): the agents' support
+                # values decide, and the solve goes on if they do not prove infeasibility.
+                self._certify_infeasible(lam, d, counters)
+                self._divergence_bound *= _DIVERGENCE_GROWTH
 
     def _extend(self, d: np.ndarray, t_end: float, traces: dict[str, DualTrace],
                 t_limit: float, budget: int, counters: _Counters

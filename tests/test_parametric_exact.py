@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from coordinator.parametric import ParametricSettings, solve_parametric
 from coordinator.transport import InProcessTransport
 from plants.random_qp import FEASIBLE_KINDS, random_problem
+from protocol.problem import CoupledProblem, make_subproblem
 from tests.engine_oracle import UNIQUE_X_KINDS, assert_matches, max_local_violation, oracle
 
 pytestmark = pytest.mark.timeout(600)
@@ -178,3 +179,16 @@ def test_the_trace_counts_the_coupling_rows_without_curvature(seed):
     assert len(steps) == result.info["newton_steps"]
     assert steps[0]["flat_rows"] == expected
     assert all(0 <= entry["flat_rows"] <= problem.n.size for entry in steps)
+
+
+@pytest.mark.parametrize("cost", [1e12, 1e15])
+def test_large_costs_give_large_multipliers_not_an_infeasibility_verdict(cost):
+    # min 1/2 x^2 + cost x, x <= 1 (and a free second agent's y), s.t. x + y = 0.5, y in [0, 0]:
+    # feasible, x = 0.5, lambda = -(cost + 0.5) beyond the certificate trigger of 1e12.
+    a = make_subproblem("a", np.eye(1), [cost], np.eye(1), ub=[1.0])
+    b = make_subproblem("b", np.eye(1), [0.0], np.eye(1), lb=[0.0], ub=[0.0])
+    p = CoupledProblem([a, b], np.array([0.5]))
+    r = solve_parametric(InProcessTransport(p), p.n)
+    assert r.status == "optimal", (r.status, r.message)
+    assert r.x[0] == pytest.approx([0.5], abs=1e-9) and r.x[1] == pytest.approx([0.0], abs=0)
+    assert r.lam[0] == pytest.approx(-(cost + 0.5), rel=1e-12)
