@@ -47,6 +47,7 @@ parsed problems are passed through
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,6 +67,8 @@ _TOP_KEYS = {"format", "subproblems", "coupling", "meta"}
 _SUB_KEYS = {"name", "H", "f", "A", "b", "Aeq", "beq", "lb", "ub"}
 _COUPLING_KEYS = {"M", "n"}
 _RAW_KEYS = {"dtype", "shape", "data"}
+# Largest dimension of a raw array (numpy's index range on every platform we run on).
+_MAX_RAW_DIMENSION = 2**31 - 1
 _TRIPLET_KEYS = {"shape", "rows", "cols", "vals"}
 
 
@@ -99,7 +102,9 @@ def loads_json(text: str | bytes) -> CoupledProblem:
     if not isinstance(text, str):
         raise ProblemError(f"expected JSON text, got {type(text).__name__}", "document")
     try:
-        doc = json.loads(text)
+        doc = json.loads(text, object_pairs_hook=_unique_keys)
+    except _DuplicateKeyError as exc:
+        raise ProblemError(f"duplicate key {exc.key!r} in one object", "document") from exc
     except json.JSONDecodeError as exc:
         raise ProblemError(
             f"malformed JSON at line {exc.lineno}, column {exc.colno}: {exc.msg}", "document"
@@ -130,7 +135,9 @@ def loads_msgpack(data: bytes) -> CoupledProblem:
     if not isinstance(data, bytes | bytearray | memoryview):
         raise ProblemError(f"expected bytes, got {type(data).__name__}", "document")
     try:
-        doc = msgpack.unpackb(bytes(data), raw=False)
+        doc = msgpack.unpackb(bytes(data), raw=False, object_pairs_hook=_unique_keys)
+    except _DuplicateKeyError as exc:
+        raise ProblemError(f"duplicate key {exc.key!r} in one map", "document") from exc
     except Exception as exc:  # msgpack raises many unrelated exception types
         raise ProblemError(f"malformed msgpack data ({exc})", "document") from exc
     return _from_document(doc, binary=True)
@@ -521,11 +528,31 @@ def _parse_raw(value: dict, field: str, where: _Where) -> np.ndarray:
                           f"got {shape!r:.60}", field)
     if not isinstance(data, bytes):
         raise where.error(f"raw array data must be bytes, got {_kind(data)}", field)
-    count = int(np.prod(shape, dtype=np.int64)) if shape else 1
+    if any(d > _MAX_RAW_DIMENSION for d in shape):
+        raise where.error(f"raw array shape {shape!r:.60} has a dimension above "
+                          f"{_MAX_RAW_DIMENSION}", field)
+    # Python integers: numpy's product wraps around (2**32 * 2**32 is 0 in int64).
+    count = math.prod(shape)
     if len(data) != count * dtype.itemsize:
         raise where.error(f"raw array data has {len(data)} bytes, shape {shape} of "
                           f"{dtype.str} needs {count * dtype.itemsize}", field)
     return np.frombuffer(data, dtype=dtype).reshape(shape).astype(float)
+
+
+class _DuplicateKeyError(ValueError):
+    def __init__(self, key: object) -> None:
+        super().__init__(key)
+        self.key = key
+
+
+def _unique_keys(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
+    # A repeated key would otherwise keep its last value and silently drop the others.
+    doc: dict[Any, Any] = {}
+    for key, value in pairs:
+        if key in doc:
+            raise _DuplicateKeyError(key)
+        doc[key] = value
+    return doc
 
 
 def _kind(value: Any) -> str:

@@ -81,7 +81,7 @@ def validate_problem(problem: CoupledProblem) -> None:
 
     Checks, in order: at least one subproblem; non-empty unique names; the
     coupling right-hand side ``n`` is a finite vector; for every subproblem
-    the shapes of ``H`` (n x n), ``f`` (n), ``A``/``b`` (m x n, m),
+    at least one variable, the shapes of ``H`` (n x n), ``f`` (n), ``A``/``b`` (m x n, m),
     ``Aeq``/``beq`` (p x n, p), ``lb``/``ub`` (n) and ``M`` (k x n with
     ``k = len(problem.n)``); no NaN or Inf anywhere except ``lb = -inf`` and
     ``ub = +inf``; ``lb <= ub``; ``H`` symmetric (``max |H - H'| <= 1e-9 max |H|
@@ -124,6 +124,11 @@ def _validate_subproblem(sub: Subproblem, k: int) -> None:
     name = sub.name
     f = _vector(sub.f, "f", name)
     n = f.shape[0]
+    if n == 0:
+        # Such an agent has nothing to decide; its coupling block M is k x 0, so it
+        # only drops out of the sum, and a user who wrote one most likely lost data.
+        raise ProblemError("no variables (len(f) = 0); a subproblem needs at least one",
+                           "f", name)
     H = _matrix(sub.H, "H", name, (n, n), "n x n with n = len(f)")
     b = _vector(sub.b, "b", name)
     _matrix(sub.A, "A", name, (b.shape[0], n), "len(b) x n")

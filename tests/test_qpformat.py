@@ -327,6 +327,32 @@ def test_msgpack_raw_array_errors() -> None:
         loads_msgpack(msgpack.packb(bad, use_bin_type=True))
 
 
+@pytest.mark.parametrize("shape", [[2**32, 2**32], [2**62, 4], [0, 2**62], [2**63, 0]])
+def test_msgpack_raw_array_shape_beyond_index_range(shape: list[int]) -> None:
+    # 2**32 * 2**32 wraps to 0 in int64: an empty buffer must not pass the size check.
+    good = msgpack.unpackb(dumps_msgpack(sample_problem()), raw=False)
+    good["subproblems"][0]["H"] = {"dtype": "<f8", "shape": shape, "data": b""}
+    with pytest.raises(ProblemError, match="dimension above") as info:
+        loads_msgpack(msgpack.packb(good, use_bin_type=True))
+    assert (info.value.field, info.value.subproblem) == ("H", "a")
+
+
+def test_duplicate_keys_are_refused_not_overwritten() -> None:
+    text = dumps_json(sample_problem())
+    inner = text.replace('"name": "a",', '"name": "a", "ub": [0.1, 0.1],', 1)
+    assert inner != text
+    with pytest.raises(ProblemError, match="duplicate key 'ub'"):
+        loads_json(inner)
+    top = text.replace('"format":', '"coupling": {}, "format":', 1)
+    with pytest.raises(ProblemError, match="duplicate key 'coupling'"):
+        loads_json(top)
+    pairs = msgpack.packb({"format": "x"}, use_bin_type=True)
+    # A map of two entries with the same key, written byte by byte (a dict cannot hold it).
+    twice = b"\x82" + pairs[1:] + pairs[1:]
+    with pytest.raises(ProblemError, match="duplicate key 'format'"):
+        loads_msgpack(twice)
+
+
 def test_msgpack_accepts_json_style_lists() -> None:
     p = sample_problem()
     doc_json = json.loads(dumps_json(p))

@@ -113,6 +113,10 @@ CASES: list[Case] = [
     ("n 2-D", lambda p: dataclasses.replace(p, n=np.ones((1, 1))), "n", None, "1-D"),
     ("no subproblems", lambda p: dataclasses.replace(p, subproblems=[]), "subproblems", None,
      "no subproblems"),
+    ("no variables", lambda p: with_sub(p, 1, H=np.zeros((0, 0)), f=np.zeros(0),
+                                         M=np.zeros((1, 0)), A=np.zeros((0, 0)), b=np.zeros(0),
+                                         lb=np.zeros(0), ub=np.zeros(0)),
+     "f", P1, "no variables"),
 ]
 
 
