@@ -10,6 +10,7 @@ from coordinator.baselines.lbfgs import LbfgsSettings, solve_lbfgs
 from coordinator.parametric import solve_parametric
 from coordinator.transport import InProcessTransport, ProcessPoolTransport
 from plants.random_qp import random_problem
+from protocol.problem import CoupledProblem, make_subproblem
 from tests.engine_oracle import oracle
 
 pytestmark = pytest.mark.timeout(300)
@@ -64,3 +65,32 @@ def test_infeasible_reported_by_every_method():
     for solver in (solve_parametric, solve_lbfgs, solve_admm):
         with InProcessTransport(problem) as transport:
             assert solver(transport, problem.n).status == "infeasible"
+
+
+@pytest.mark.parametrize(("kind", "seed"), [("psd", 3), ("zero_hessian", 1), ("zero_hessian", 4)])
+def test_lbfgs_and_admm_solve_the_problem_not_its_regularization(kind, seed):
+    # Agents with singular Hessians add eps/2 |x - x_c|^2; a baseline that stopped at the
+    # first convergence reported the optimum of that regularized problem.
+    problem = random_problem(4, 8, 5, seed=seed, kind=kind)
+    reference = oracle(problem)
+    scale = 1 + abs(reference.objective)
+    for solver in (solve_lbfgs, solve_admm):
+        with InProcessTransport(problem) as transport:
+            result = solver(transport, problem.n)
+        assert result.status == "optimal", (solver.__name__, result.message)
+        own = problem.objective(result.x)
+        # At the default tolerance 1e-6 the solutions are within 2e-7; those of the
+        # regularized problem were 2.7e-5 to 1.1e-4 off on these instances.
+        assert abs(own - reference.objective) <= 5e-6 * scale, (solver.__name__, own)
+        assert abs(result.objective - own) <= 1e-6 * scale, (solver.__name__, result.objective)
+
+
+def test_lbfgs_and_admm_do_not_call_an_unbounded_problem_optimal():
+    a = make_subproblem("a", np.eye(1), [0.0], np.eye(1))
+    b = make_subproblem("b", np.zeros((1, 1)), [1.0], np.zeros((1, 1)))  # min y, y free
+    problem = CoupledProblem([a, b], np.array([0.5]))
+    for solver in (solve_lbfgs, solve_admm):
+        with InProcessTransport(problem) as transport:
+            result = solver(transport, problem.n)
+        assert result.status != "optimal", solver.__name__
+        assert "proximal rounds did not settle" in result.message

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agents.qp.errors import AgentError
+from coordinator.baselines.proximal import recentre, unsettled_message
 from coordinator.result import SolveResult
 from coordinator.transport import AgentTransport
 
@@ -38,12 +39,18 @@ class AdmmSettings:
         Initial penalty.
     adapt_every : int
         Rounds between penalty updates (0 disables).
+    max_prox_rounds : int
+        Proximal rounds when some agent's Hessian is singular
+        (:mod:`coordinator.baselines.proximal`): after each convergence the centres
+        move and the iteration goes on, until no centre moves by more than
+        ``tol`` (relative to ``1 + max|x|``), at most ``max_prox_rounds`` times.
     """
 
     tol: float = 1e-6
     max_iterations: int = 5000
     rho: float = 1.0
     adapt_every: int = 10
+    max_prox_rounds: int = 100
 
 
 def solve_admm(
@@ -82,7 +89,8 @@ def solve_admm(
     xs: dict[str, np.ndarray] = {}
     objective = np.nan
     coupling = np.inf
-    rounds = 0
+    rounds = prox_rounds = 0
+    unsettled = converged = False
     try:
         for rounds in range(1, s.max_iterations + 1):
             points = transport.call("augmented", {nm: (z[nm] - u[nm], rho) for nm in names})
@@ -108,7 +116,13 @@ def solve_admm(
                 primal_res = max(primal_res, float(np.max(np.abs(r), initial=0.0)))
                 u[nm] = u[nm] + r
             if coupling <= tol_abs and primal_res <= tol_abs and dual_res <= tol_abs:
-                break
+                if recentre(transport, xs.values(), s.tol):
+                    converged = True
+                    break
+                prox_rounds += 1
+                if prox_rounds > s.max_prox_rounds:
+                    unsettled = True
+                    break
             if s.adapt_every and rounds % s.adapt_every == 0:
                 factor = 1.0
                 if primal_res > 10 * dual_res:
@@ -130,7 +144,10 @@ def solve_admm(
     lam = np.zeros(n.shape[0])
     for nm in names:
         lam[rows[nm]] = rho * u[nm]
-    converged = coupling <= tol_abs
+    if unsettled:
+        message = unsettled_message(prox_rounds)
+    elif not converged:
+        message = f"ADMM stopped after {rounds} rounds"
     return SolveResult(
         method="admm",
         status="optimal" if converged else "max_iterations",
@@ -141,6 +158,6 @@ def solve_admm(
         effective_iterations=float(rounds),
         solve_time_s=time.perf_counter() - start,
         coupling_residual=coupling,
-        message="" if converged else f"ADMM stopped after {rounds} rounds",
+        message="" if converged else message,
         info={"rho": rho},
     )

@@ -20,6 +20,7 @@ import scipy.optimize as so
 
 from agents.qp.errors import AgentError
 from agents.qp.piece import DualPoint
+from coordinator.baselines.proximal import recentre, unsettled_message
 from coordinator.result import SolveResult
 from coordinator.transport import AgentTransport
 
@@ -38,11 +39,17 @@ class LbfgsSettings:
         Maximum coordination rounds (dual evaluations).
     memory : int
         L-BFGS memory.
+    max_prox_rounds : int
+        Proximal rounds when some agent's Hessian is singular
+        (:mod:`coordinator.baselines.proximal`): the run is restarted from its
+        multipliers after each move of the centres, until no centre moves by more
+        than ``tol`` (relative to ``1 + max|x|``), at most ``max_prox_rounds`` times.
     """
 
     tol: float = 1e-6
     max_iterations: int = 5000
     memory: int = 20
+    max_prox_rounds: int = 100
 
 
 class _StopError(Exception):
@@ -109,22 +116,19 @@ def solve_lbfgs(
     x0 = np.zeros_like(n) if lam0 is None else np.asarray(lam0, dtype=float)
     message = ""
     try:
-        res = so.minimize(
-            negative_dual,
-            x0,
-            jac=True,
-            method="L-BFGS-B",
-            options={
-                "maxcor": s.memory,
-                "gtol": 0.0,
-                "ftol": 0.0,
-                "maxiter": s.max_iterations,
-                "maxfun": s.max_iterations,
-            },
-        )
-        message = f"L-BFGS-B stopped: {res.message}"
-    except _StopError:
-        pass
+        for prox_round in range(s.max_prox_rounds + 1):
+            message = _run_lbfgs(negative_dual, x0, s)
+            if not state.get("converged", False):
+                break
+            if recentre(transport, (p.x for p in state["points"].values()), s.tol):
+                break
+            if prox_round == s.max_prox_rounds:
+                state["converged"] = False
+                message = unsettled_message(prox_round + 1)
+                break
+            # The solutions of the re-centred problem: the last round's are stale.
+            x0 = state["lam"].copy()
+            state.update(converged=False, residual=np.inf)
     except AgentError as err:
         status = "infeasible" if err.kind == "infeasible" else "error"
         return SolveResult(
@@ -154,7 +158,29 @@ def solve_lbfgs(
     )
 
 
+def _run_lbfgs(negative_dual: Callable[[np.ndarray], tuple[float, np.ndarray]],
+               x0: np.ndarray, s: LbfgsSettings) -> str:
+    """One L-BFGS-B run from ``x0``; its message when it stops on its own."""
+    try:
+        res = so.minimize(
+            negative_dual,
+            x0,
+            jac=True,
+            method="L-BFGS-B",
+            options={
+                "maxcor": s.memory,
+                "gtol": 0.0,
+                "ftol": 0.0,
+                "maxiter": s.max_iterations,
+                "maxfun": s.max_iterations,
+            },
+        )
+    except _StopError:
+        return ""
+    return f"L-BFGS-B stopped: {res.message}"
+
+
 def _local_objective(lam: np.ndarray, point: DualPoint) -> float:
-    # J_i(x) = g_i(lam) - lam' M_i x, recovered from what the agent sent (exact unless the
-    # agent regularized a singular Hessian, where it includes the small proximal term).
+    # J_i(x) = g_i(lam) - lam' M_i x, recovered from what the agent sent; a regularized
+    # agent's value adds eps/2 |x - x_c|^2, which the settled proximal rounds make vanish.
     return float(point.value - lam @ point.gradient)
