@@ -10,6 +10,7 @@ import pytest
 from paracoord.bench.water import shift_multipliers
 from paracoord.cli import main
 from plants.water import auto_partition, dwn3_network
+from plants.water.fileformat import save_network
 from plants.water.mpc import MpcBuilder
 
 pytestmark = pytest.mark.timeout(300)
@@ -134,3 +135,22 @@ def test_the_timed_piqp_step_is_the_fastest_warm_instance(capsys, monkeypatch):
     central = json.loads(capsys.readouterr().out)["methods"]["centralized"]
     assert len(speeds) == water.WARM_PIQP_INSTANCES
     assert central["per_step"]["time_s"] == [1.0, 1.0]
+
+
+@pytest.mark.parametrize("flags", [
+    ["--network", "dwn3", "--scale", "1"],
+    ["--network", "medium", "--scale-sweep", "1"],
+    ["--network-file", "{dwn3}", "--scale-sweep", "1,2"],
+    ["--scale", "1", "--scale-sweep", "1"],
+    ["--methods", ","],
+])
+def test_flags_that_would_be_ignored_are_refused(flags, capsys, tmp_path):
+    # --network dwn3 --scale 1 ran the scaled Barcelona-size copies; a sweep of a file ran
+    # its first case before failing; an empty method list ran the centralized one only.
+    save_network(dwn3_network(), tmp_path / "dwn3.json")
+    flags = [flag.format(dwn3=tmp_path / "dwn3.json") for flag in flags]
+    code = main(["bench", "water", *flags, "--horizon", "2", "--steps", "1", "--workers", "1",
+                 "--no-progress"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("paracoord: error: ") and len(err.strip().splitlines()) == 1

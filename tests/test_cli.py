@@ -331,3 +331,16 @@ def test_a_bad_update_file_is_one_line_naming_the_problem(tmp_path, content, nee
     with pytest.raises(ValueError) as info:
         _read_updates(str(path))
     assert needle in str(info.value) and "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("flags", [
+    ["--subsystems", "99999999999999999999", "--size", "3"],  # an OverflowError inside numpy
+    ["--subsystems", "2", "--size", "3", "--coupling", "99999999999"],
+    ["--subsystems", "2", "--size", "3", "--methods", ","],  # an empty table, exit 0
+])
+def test_bench_random_refuses_what_it_cannot_build_or_would_not_run(flags, capsys):
+    from paracoord.cli import main
+
+    assert main(["bench", "random", *flags, "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("paracoord: error: ") and len(err.strip().splitlines()) == 1, err

@@ -22,6 +22,9 @@ from plants.random_qp import random_problem
 from protocol.problem import CoupledProblem
 
 BENCH_METHODS = ("centralized", "parametric", "lbfgs", "admm")
+# Largest problem the benchmark builds (variables, or coupling rows): beyond it numpy
+# fails to allocate or to index, long after the command line was accepted.
+MAX_VARIABLES = 10_000_000
 
 
 def machine_description() -> dict[str, Any]:
@@ -209,6 +212,13 @@ def _cmd_bench_random(args: Any) -> int:
     unknown = [m for m in methods if m not in BENCH_METHODS]
     if unknown:
         return report_error(args, f"unknown method(s): {', '.join(unknown)}", EXIT_USAGE)
+    if not methods:
+        return report_error(args, "--methods names no method", EXIT_USAGE)
+    largest = max(args.subsystems) * args.size
+    if largest > MAX_VARIABLES or (args.coupling or 0) > MAX_VARIABLES:
+        return report_error(args, f"{max(args.subsystems)} subsystems of {args.size} variables "
+                            f"and {args.coupling or max(args.subsystems)} coupling rows: at most "
+                            f"{MAX_VARIABLES:,} of each", EXIT_USAGE)
     report = run_random_bench(
         args.subsystems,
         args.size,

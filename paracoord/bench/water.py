@@ -735,11 +735,22 @@ def _format_table(report: dict[str, Any]) -> str:
 
 
 def _config_from_args(args: argparse.Namespace) -> WaterBenchConfig:
+    scaled = args.scale is not None or args.scale_sweep is not None
+    if args.scale is not None and args.scale_sweep is not None:
+        raise ValueError("give --scale or --scale-sweep, not both")
+    if scaled and args.network_file is not None:
+        raise ValueError("--scale and --scale-sweep copy the generated Barcelona-size "
+                         "network; they do not apply to --network-file")
+    if scaled and args.network not in (None, "barcelona"):
+        raise ValueError("--scale and --scale-sweep copy the generated Barcelona-size "
+                         f"network; --network {args.network} does not apply")
     methods = tuple(m for m in args.methods.split(",") if m)
+    if not methods:
+        raise ValueError("--methods names no method")
     if "centralized" not in methods:
         methods = ("centralized", *methods)
     return WaterBenchConfig(
-        network=args.network,
+        network=args.network or "medium",
         network_file=args.network_file,
         scale=args.scale,
         horizon=args.horizon,
@@ -804,7 +815,9 @@ def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
     b = bench_subparsers.add_parser(
         "water", help="closed-loop water-network MPC: all methods per step (report sec. 5.6)"
     )
-    b.add_argument("--network", choices=NETWORKS, default="medium")
+    b.add_argument("--network", choices=NETWORKS, default=None,
+                   help="generated network (default medium; with --scale or --scale-sweep "
+                   "only barcelona, whose copies they make)")
     b.add_argument("--network-file", default=None, metavar="FILE",
                    help="a paracoord-water/1 file (paracoord water import) or an EPANET .inp; "
                    "overrides --network")
