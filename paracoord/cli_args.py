@@ -58,6 +58,33 @@ def positive_float(text: str) -> float:
     return value
 
 
+#: Longest deadline or time budget :func:`positive_seconds` accepts: one week. Longer is a
+#: typo, and far longer values overflow the OS timers (``OverflowError`` from ``select``,
+#: ``threading`` and ``subprocess`` deadlines) instead of being refused.
+MAX_SECONDS = 7 * 24 * 3600.0
+
+
+def positive_seconds(text: str) -> float:
+    """argparse type: a deadline or time budget, a number of seconds > 0 and at most
+    :data:`MAX_SECONDS` (one week).
+
+    Parameters
+    ----------
+    text : str
+        The flag's value, e.g. ``"20"`` or ``"0.5"``.
+
+    Returns
+    -------
+    float
+        The number of seconds.
+    """
+    what = f"a number of seconds > 0 and at most {MAX_SECONDS:g}"
+    value = _finite_float(text, what)
+    if not 0.0 < value <= MAX_SECONDS:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text}")
+    return value
+
+
 def int_list(text: str) -> list[int]:
     """argparse type: positive integers separated by commas (``10,50,200``)."""
     try:

@@ -137,3 +137,34 @@ def test_chaos_cli_refuses_unknown_cases():
     r = subprocess.run(cli("chaos", "--cases", "nope"), capture_output=True, text=True,
                        timeout=60, env=child_env(), cwd=str(ROOT))
     assert r.returncode == 2 and "unknown case" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("flags, word", [
+    (["--cases", ","], "expected case names"),  # was read as "every case"
+    (["--cases", ""], "expected case names"),
+    (["--budget", "nan"], "a number of seconds > 0"),  # was an unlimited budget
+    (["--budget", "inf"], "a number of seconds > 0"),
+    (["--budget", "0"], "a number of seconds > 0"),
+])
+def test_chaos_cli_refuses_empty_selections_and_unbounded_budgets(capsys, flags, word):
+    from paracoord.cli import build_parser
+
+    with pytest.raises(SystemExit) as exit_:
+        build_parser().parse_args(["chaos", *flags])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("paracoord chaos: error: argument --") and word in err
+
+
+def test_chaos_cli_budget_used_up_is_not_a_complete_drill(capsys):
+    from paracoord.cli import build_parser
+    from paracoord.commands.chaos import EXIT_INCOMPLETE
+
+    # 1e-9 s is used up before the first case starts: nothing runs, nothing fails.
+    args = build_parser().parse_args(["chaos", "--json", "--cases", "bad_problems,bad_messages",
+                                      "--budget", "1e-9"])
+    assert args.func(args) == EXIT_INCOMPLETE == 3
+    report = json.loads(capsys.readouterr().out)
+    assert report["passed"] == report["failed"] == 0
+    assert report["skipped"] == report["skipped_budget"] == 2
+    assert all(c["budget_used_up"] for c in report["cases"])

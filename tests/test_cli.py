@@ -344,3 +344,26 @@ def test_bench_random_refuses_what_it_cannot_build_or_would_not_run(flags, capsy
     assert main(["bench", "random", *flags, "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("paracoord: error: ") and len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.parametrize(("content", "needle"), [
+    ("not json {{{", "cannot parse Zenoh config"),
+    ('{ mode: "bogus" }', "unknown variant `bogus`"),
+    (None, "is a directory"),
+])
+@pytest.mark.parametrize("command", [["router"], ["submit", "--status"], ["nodes", "list"]])
+def test_a_zenoh_config_that_zenoh_cannot_read_is_refused_by_the_parser(
+        command, content, needle, tmp_path, capsys):
+    # A malformed file was accepted and the session then failed with exit 1.
+    from paracoord.cli import build_parser
+
+    path = tmp_path / "zenoh.json5"
+    if content is None:
+        path.mkdir()
+    else:
+        path.write_text(content)
+    with pytest.raises(SystemExit) as info:
+        build_parser().parse_args([*command, "--config", str(path)])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "argument --config" in err and needle in err, err

@@ -204,6 +204,93 @@ def test_init_bad_input_is_one_line_exit_2(tmp_path, capsys, argv, word):
     assert "\n" not in err and "Traceback" not in err
 
 
+def _usage_error(capsys, argv: list[str]) -> str:
+    """The one error line argparse prints for ``paracoord security ARGV`` (exit 2)."""
+    from paracoord.commands.security import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    assert exit_.value.code == 2
+    return capsys.readouterr().err.strip().splitlines()[-1]
+
+
+@pytest.mark.parametrize("flags, word", [
+    (["--tls", "--days", "3000000"], "from 1 to 36500"),  # past the year 9999: OverflowError
+    (["--tls", "--router-host", "bad host name!"], "'bad host name!' is neither"),
+    (["--tls", "--router-host", "router,-edge"], "'-edge' is neither"),
+    (["--tls", "--router-host", "10.0.0"], "'10.0.0' is neither"),
+    (["--tls", "--router-host", ",,"], "expected host names or IP addresses"),
+])
+def test_init_refuses_bad_validity_and_router_hosts_before_writing(tmp_path, capsys, flags,
+                                                                   word):
+    err = _usage_error(capsys, ["init", str(tmp_path / "x"), "--deployment", "p", *flags])
+    assert err.startswith("paracoord security init: error: argument --") and word in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_init_puts_every_router_host_in_the_certificate(tmp_path, capsys):
+    from cryptography import x509
+
+    from paracoord.commands.security import main
+
+    out = tmp_path / "sec"
+    assert main(["init", str(out), "--deployment", D, "--tls", "--days", "36500",
+                 "--router-host", "router.example.com, ::1", "--router-host", "10.0.0.5"]) == 0
+    cert = x509.load_pem_x509_certificate((out / "router" / "cert.pem").read_bytes())
+    sans = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert [str(n.value) for n in sans] == ["router.example.com", "::1", "10.0.0.5"]
+
+
+def _zenoh_config(tmp_path, name: str, content: bytes) -> str:
+    path = tmp_path / name
+    path.write_bytes(content)
+    return str(path)
+
+
+@pytest.mark.parametrize("content, reason", [
+    (b"not json {{{", "line 1, column 1: expected array, boolean"),
+    (bytes(range(128, 256)), "stream did not contain valid UTF-8"),
+    (b'{"mode": "bogus"}', "line 1, column 10: unknown variant `bogus`"),
+    (b'{"mode": "client", "connect": {"endpoints": ["nonsense"]}}',
+     "Endpoints must be of the form"),
+])
+def test_check_reports_a_malformed_config_as_bad_input(tmp_path, capsys, content, reason):
+    from paracoord.commands.security import main
+
+    cfg = _zenoh_config(tmp_path, "c.json5", content)
+    # Not "refused: connection refused (bad config ...)", exit 1: no connection was tried.
+    assert main(["check", "--config", cfg, "--timeout", "5"]) == 2
+    captured = capsys.readouterr()
+    err = captured.err.strip()
+    assert err.startswith(f"paracoord security check: error: cannot parse Zenoh config {cfg}: ")
+    assert reason in err and " at /" not in err and "\n" not in err
+    assert captured.out == ""
+
+
+@pytest.mark.parametrize("config, word", [
+    (".", "'.' is a directory"),  # was "no such file '.'"
+    ("no-such.json5", "no such file"),
+])
+def test_check_names_what_is_wrong_with_the_config_path(capsys, config, word):
+    from paracoord.commands.security import main
+
+    assert main(["check", "--config", config]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("paracoord security check: error: ") and word in err
+    assert "\n" not in err
+
+
+@pytest.mark.parametrize("flags, word", [
+    (["--timeout", "1e308"], "at most 604800"),  # subprocess's deadline: OverflowError
+    (["--timeout", "nan"], "at most 604800"),
+    (["--timeout", "0"], "at most 604800"),
+])
+def test_check_bad_flags_are_usage_errors(tmp_path, capsys, flags, word):
+    cfg = _zenoh_config(tmp_path, "c.json5", b'{"mode": "client"}')
+    err = _usage_error(capsys, ["check", "--config", cfg, *flags])
+    assert err.startswith("paracoord security check: error: argument --") and word in err
+
+
 # ----------------------------------------------------------------- real processes
 
 

@@ -47,7 +47,9 @@ def run_drill(names: Sequence[str] | None = None, workdir: Path | None = None,
     -------
     dict
         ``solves_attempted``, ``solves_exact``, ``solves_failed_clear``,
-        ``wrong_results``, ``hangs``, ``cases`` and ``wall_time_s``.
+        ``wrong_results``, ``hangs``, ``cases``, ``passed``, ``failed``, ``skipped``,
+        ``skipped_budget`` (cases not started because the budget ran out) and
+        ``wall_time_s``.
     """
     say = say or (lambda msg: print(msg, file=sys.stderr, flush=True))
     cases = all_cases()
@@ -69,7 +71,8 @@ def run_drill(names: Sequence[str] | None = None, workdir: Path | None = None,
             elapsed = time.monotonic() - start
             if elapsed > budget_s:
                 records.append(case_record(case.name, case.group, "skipped",
-                                           detail=f"time budget of {budget_s:g} s used up"))
+                                           detail=f"time budget of {budget_s:g} s used up",
+                                           budget_used_up=True))
                 continue
             say(f"chaos [{i}/{len(cases)}] {case.name} ...")
             ctx = CaseContext(workdir / case.name, tally, say)
@@ -98,6 +101,8 @@ def run_drill(names: Sequence[str] | None = None, workdir: Path | None = None,
     report["passed"] = sum(r["outcome"] == "pass" for r in records)
     report["failed"] = sum(r["outcome"] in ("fail", "error") for r in records)
     report["skipped"] = sum(r["outcome"] == "skipped" for r in records)
+    # Told apart from the skips for want of root: these cases were not run at all.
+    report["skipped_budget"] = sum(bool(r.get("budget_used_up")) for r in records)
     report["wall_time_s"] = round(time.monotonic() - start, 1)
     report["machine"] = {"python": platform.python_version(), "system": platform.platform()}
     if tally.wrong_details:

@@ -27,18 +27,30 @@ The rules are documented in :mod:`protocol.bus.security` and docs/threat_model.m
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
 import os
+import re
 import sys
 from pathlib import Path
 from typing import Any
 
-from paracoord.cli_args import port_number, positive_float, positive_int
+from paracoord.cli_args import port_number, positive_int, positive_seconds
 from protocol.bus.security import Bundle, SecurityError, build_bundle, parse_roles
+from protocol.bus.zenoh_bus import zenoh_config_file
 
-__all__ = ["main", "register", "write_bundle"]
+__all__ = ["main", "register", "router_hosts", "write_bundle"]
 
 EXIT_USAGE = 2
+
+#: Longest certificate validity ``--days`` accepts (100 years). The certificate library
+#: stops at the year 9999 (Python's ``datetime``) and overflows past it; a fixed, round
+#: bound is refused the same way every day, long before that.
+MAX_DAYS = 36500
+
+#: One RFC 1123 host name label: letters, digits and hyphens, 1-63 characters, no hyphen
+#: at either end.
+_LABEL = re.compile(r"(?!-)[A-Za-z0-9-]{1,63}(?<!-)")
 
 
 def write_bundle(bundle: Bundle, directory: Path, force: bool = False) -> list[Path]:
@@ -71,6 +83,56 @@ def _split(items: list[str] | None) -> list[str]:
     return [p.strip() for item in items or [] for p in item.split(",") if p.strip()]
 
 
+def _validity_days(text: str) -> int:
+    """argparse type: a certificate validity in days, 1 to :data:`MAX_DAYS`."""
+    days = positive_int(text)
+    if days > MAX_DAYS:
+        raise argparse.ArgumentTypeError(
+            f"expected a number of days from 1 to {MAX_DAYS}, got {text}")
+    return days
+
+
+def _is_host_name(name: str) -> bool:
+    """``name`` is a DNS name by RFC 1123 (at most 253 characters, every label valid, the
+    last not all digits: ``10.0.0`` is a mistyped address, not a name)."""
+    labels = name.split(".")
+    return (len(name) <= 253 and all(_LABEL.fullmatch(label) for label in labels)
+            and not labels[-1].isdigit())
+
+
+def router_hosts(text: str) -> list[str]:
+    """argparse type: comma-separated names and IP addresses for the router certificate.
+
+    Each item is an IPv4 or IPv6 address (:mod:`ipaddress`) or an RFC 1123 host name;
+    empty items between commas are ignored, but at least one item is required (an empty
+    list would otherwise fall back to the defaults without a word).
+
+    Parameters
+    ----------
+    text : str
+        The value of one ``--router-host``, e.g. ``"router,10.0.0.5"``.
+
+    Returns
+    -------
+    list of str
+        The names and addresses, in order.
+    """
+    hosts = [h.strip() for h in text.split(",") if h.strip()]
+    if not hosts:
+        raise argparse.ArgumentTypeError(
+            f"expected host names or IP addresses separated by commas, got {text!r}")
+    for host in hosts:
+        try:
+            ipaddress.ip_address(host)
+        except ValueError:
+            if not _is_host_name(host):
+                raise argparse.ArgumentTypeError(
+                    f"{host!r} is neither an IP address nor a valid host name (letters, "
+                    "digits and hyphens, labels of 1-63 characters separated by dots)"
+                    ) from None
+    return hosts
+
+
 def _endpoint(proto: str, host_port: str, what: str) -> str:
     host, sep, port = host_port.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
@@ -91,7 +153,8 @@ def _init(args: argparse.Namespace) -> int:
                    for c in (_split(args.connect) or [f"127.0.0.1:{port}"])]
         listen = [_endpoint(proto, c if ":" in c else f"{c}:{port}", "--listen")
                   for c in (_split(args.listen) or [f"0.0.0.0:{port}"])]
-        hosts = _split(args.router_host) or ["localhost", "127.0.0.1", "router"]
+        hosts = ([h for group in args.router_host for h in group] if args.router_host
+                 else ["localhost", "127.0.0.1", "router"])
         directory = Path(args.dir)
         prefix = args.path_prefix or str(directory.resolve())
         bundle = build_bundle(args.deployment, roles, mode, connect=connect, listen=listen,
@@ -119,8 +182,12 @@ def _init(args: argparse.Namespace) -> int:
 def _check(args: argparse.Namespace) -> int:
     from paracoord.security_probe import probe
 
-    if not Path(args.config).is_file():
-        print(f"paracoord security check: error: no such file {args.config!r}", file=sys.stderr)
+    # Checked here, not by the parser, so that the other flags' errors do not depend on
+    # the file; the probe's child would report a malformed config as a refused connection.
+    try:
+        zenoh_config_file(args.config)
+    except argparse.ArgumentTypeError as exc:
+        print(f"paracoord security check: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     result = probe(args.config, timeout_s=args.timeout)
     if args.json:
@@ -160,13 +227,14 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--listen", action="append", default=None, metavar="HOST[:PORT]",
                    help="Router listen address (default 0.0.0.0).")
     p.add_argument("--router-host", action="append", default=None, metavar="NAME",
-                   help="Names and addresses in the router certificate (default "
-                   "localhost,127.0.0.1,router).")
+                   type=router_hosts,
+                   help="Comma-separated host names (RFC 1123) and IP addresses in the router "
+                   "certificate (default localhost,127.0.0.1,router).")
     p.add_argument("--path-prefix", default=None, metavar="PATH",
                    help="Where DIR is seen by the processes, e.g. /etc/paracoord/security in "
                    "containers (default: DIR's absolute path).")
-    p.add_argument("--days", type=positive_int, default=365,
-                   help="Certificate validity (default 365).")
+    p.add_argument("--days", type=_validity_days, default=365,
+                   help=f"Certificate validity in days, 1 to {MAX_DAYS} (default 365).")
     p.add_argument("--force", action="store_true", help="Replace an existing bundle in DIR.")
     p.add_argument("--json", action="store_true", help="Print the manifest as JSON.")
     p.set_defaults(func=_init)
@@ -176,8 +244,8 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
                        "'ok' or the reason the router refused it (TLS alert, untrusted "
                        "certificate, user/password).")
     p.add_argument("--config", "-c", required=True, metavar="FILE", help="Zenoh config file.")
-    p.add_argument("--timeout", type=positive_float, default=20.0, metavar="SECONDS",
-                   help="Deadline (default 20 s).")
+    p.add_argument("--timeout", type=positive_seconds, default=20.0, metavar="SECONDS",
+                   help="Deadline, more than 0 and at most a week (default 20 s).")
     p.add_argument("--json", action="store_true", help="Print JSON.")
     p.set_defaults(func=_check)
 

@@ -163,12 +163,53 @@ def zenoh_endpoint(text: str) -> str:
 
 
 def zenoh_config_file(text: str) -> str:
-    """argparse type: a Zenoh configuration file that exists and can be read."""
+    """argparse type: a Zenoh configuration file that exists, can be read and parses.
+
+    Parameters
+    ----------
+    text : str
+        The path given to ``--config``.
+
+    Returns
+    -------
+    str
+        ``text``; a file Zenoh's own parser (``zenoh.Config.from_file``) accepts, so that
+        a malformed one is bad input (exit 2) rather than a failure of the session.
+    """
     path = Path(text)
-    if not path.is_file():
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a directory, expected a Zenoh "
+                                         "config file")
+    if not path.exists():
         raise argparse.ArgumentTypeError(f"no such file: {text!r}")
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"{text!r} is not a regular file")
     if not os.access(path, os.R_OK):
         raise argparse.ArgumentTypeError(f"cannot read {text!r}")
+    import zenoh
+
+    try:
+        zenoh.Config.from_file(text)
+    except Exception as exc:  # zenoh raises its own ZError for every parse failure
+        raise argparse.ArgumentTypeError(
+            f"cannot parse Zenoh config {text}: {_config_parse_error(exc)}") from exc
+    return text
+
+
+def _config_parse_error(exc: BaseException) -> str:
+    """Zenoh's parse error of a config file as one short line, with its line and column."""
+    text = zenoh_message(exc)
+    # serde's errors: 'JSON error: Message { msg: "...", location: Some(Location { line: 4,
+    # column: 11 }) }'.
+    serde = re.search(r'msg: "(.*)", location: (?:Some\(Location \{ line: (\d+), '
+                      r"column: (\d+) \}\)|None)", text)
+    if serde:
+        where = f"line {serde[2]}, column {serde[3]}: " if serde[2] else ""
+        return where + serde[1]
+    # The JSON5 parser's: '--> 1:1 | 1 | not json {{{ | ^--- | = expected ...'.
+    pest = re.match(r"--> (\d+):(\d+) .*\| = (.+)$", text)
+    if pest:
+        return f"line {pest[1]}, column {pest[2]}: {pest[3]}"
     return text
 
 
