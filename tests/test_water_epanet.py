@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import warnings
 
 import numpy as np
@@ -22,6 +23,7 @@ wntr = pytest.importorskip("wntr")
 
 from coordinator.api import solve  # noqa: E402
 from coordinator.baselines.centralized import solve_centralized  # noqa: E402
+from paracoord.commands.water import MAX_QP_HORIZON  # noqa: E402
 from paracoord.commands.water import main as water_main  # noqa: E402
 from plants.water import (  # noqa: E402
     bfs_partition,
@@ -51,7 +53,7 @@ from plants.water.epanet_math import (  # noqa: E402
 )
 from plants.water.fileformat import dumps, loads  # noqa: E402
 from plants.water.mpc import MpcBuilder  # noqa: E402
-from plants.water.network import NetworkError  # noqa: E402
+from plants.water.network import Network, NetworkError  # noqa: E402
 from plants.water.partition import PartitionError  # noqa: E402
 from tests.hypothesis_budget import examples  # noqa: E402
 
@@ -212,6 +214,131 @@ def test_unreadable_file_names_the_file(tmp_path):
         import_inp(bad)
     with pytest.raises(EpanetImportError, match="max_velocity"):
         ImportOptions(max_velocity=0)
+
+
+# ------------------------------------------------------------------ bad input files
+
+
+def _net1_edit(tmp_path, pattern, replacement):
+    """Net1 with one regular-expression edit (it must match exactly once)."""
+    text, n = re.subn(pattern, replacement, shipped_inp("Net1").read_text(), count=1,
+                      flags=re.MULTILINE)
+    assert n == 1, pattern
+    path = tmp_path / "net1-edited.inp"
+    path.write_text(text)
+    return path
+
+
+NOTHING = "no junctions, tanks or reservoirs: nothing to import"
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("", "the file is empty"),
+        ("\n\n  \n", NOTHING),
+        ("[END]\n", NOTHING),
+        ("[TITLE]\nx\n[END]\n", NOTHING),
+        # a reservoir no link leaves is dropped as idle: nothing is left
+        ("[RESERVOIRS]\n R1 50 ;\n[OPTIONS]\n Units CMH\n[END]\n", "nothing left to import"),
+    ],
+)
+def test_inp_without_a_network_is_refused(tmp_path, text, message):
+    path = tmp_path / "e.inp"
+    path.write_text(text)
+    with pytest.raises(EpanetImportError, match=re.escape(message)):
+        import_inp(path)
+
+
+@pytest.mark.parametrize(
+    ("value", "message"),
+    [
+        ("-50.5", "diameter -50.5 is negative (EPANET error 209)"),
+        ("0", "diameter 0 (EPANET makes it a reservoir of fixed level"),
+    ],
+)
+def test_tank_diameter_must_be_positive(tmp_path, value, message):
+    path = _net1_edit(tmp_path, r"^( 2\s+850\s+120\s+100\s+150\s+)50\.5", rf"\g<1>{value}")
+    with pytest.raises(EpanetImportError, match=r"\[TANKS\] line 24: tank '2': "
+                       + re.escape(message)):
+        import_inp(path)
+
+
+def test_duplicate_ids_are_refused_as_epanet_does(tmp_path):
+    path = _net1_edit(tmp_path, r"^( 32\s+710\s+100.*)$", "\\1\n\\1")
+    with pytest.raises(EpanetImportError, match=r"\[JUNCTIONS\] line 17: duplicate ID '32' "
+                       r"\(the junction at line 16 has it; EPANET error 215\)"):
+        import_inp(path)
+    # junctions and tanks share one ID space; renaming tank 2 leaves pipe 110 at an
+    # unknown node, which makes WNTR fail: the duplicate is still what is named
+    path = _net1_edit(tmp_path, r"^ 2(\s+850)", r" 32\1")
+    with pytest.raises(EpanetImportError, match=r"\[TANKS\] line 24: duplicate ID '32'"):
+        import_inp(path)
+
+
+def test_pattern_timestep_must_be_positive(tmp_path):
+    # WNTR reads 0:00 as 1 s, which averaged Net1's 12-factor pattern to a constant 1
+    path = _net1_edit(tmp_path, r"(Pattern Timestep\s+)2:00", r"\g<1>0:00")
+    with pytest.raises(EpanetImportError,
+                       match=r"\[TIMES\] line 119: Pattern Timestep 0:00 must be positive"):
+        import_inp(path)
+
+
+def test_truncated_and_inconsistent_files_name_section_line_and_id(tmp_path):
+    truncated = tmp_path / "truncated.inp"
+    truncated.write_text("\n".join(shipped_inp("Net1").read_text().splitlines()[:33]))
+    with pytest.raises(EpanetImportError, match=r"\[JUNCTIONS\] line 8 \('10 710 0'\): the "
+                       r"file gives no flow units.*no \[END\] line: is it cut short\?"):
+        import_inp(truncated)
+    # reservoir 9 deleted: pump 9 starts at a node the file no longer defines
+    path = _net1_edit(tmp_path, r"^ 9\s+800.*$", "")
+    with pytest.raises(EpanetImportError, match=r"\[PUMPS\] line 43 \('9 9 10 HEAD 1'\): "
+                       r"ID '9' is not defined in the file"):
+        import_inp(path)
+    path = _net1_edit(tmp_path, r"(Units\s+)GPM", r"\g<1>FOO")
+    with pytest.raises(EpanetImportError,
+                       match=r"\[OPTIONS\] line \d+ \('Units FOO'\): unknown value 'FOO'"):
+        import_inp(path)
+    # WNTR's own errors (wrapped as "error 200") keep their section and line
+    bad = tmp_path / "bad.inp"
+    bad.write_text("[OPTIONS]\n Units CMH\n[JUNCTIONS]\n J1 10 0 ;\n[PIPES]\n"
+                   " P1 J1 J9 100 300 100 0 Open ;\n")
+    with pytest.raises(EpanetImportError, match=r"\[PIPES\]: \(Error 203\) undefined node, "
+                       r"'J9', at line 6"):
+        import_inp(bad)
+
+
+def test_cli_names_what_is_wrong_with_the_input_file(tmp_path, capsys):
+    empty_inp = tmp_path / "empty.inp"
+    empty_inp.write_text("")
+    empty_net = tmp_path / "empty.json"  # as imports wrote it before they were refused
+    empty_net.write_text(dumps(Network("empty", (), (), (), (), ())))
+    cases = [
+        (["import", "/dev/null"], "/dev/null: not a regular file"),
+        (["import", str(tmp_path)], "is a directory, not a file"),
+        (["import", str(empty_inp)], "the file is empty"),
+        (["qp", "/dev/null"], "NET '/dev/null': not a regular file"),
+        (["qp", str(tmp_path)], "is a directory, not a file"),
+        (["qp", str(empty_inp)], "the file is empty"),
+        (["qp", str(empty_net)], "the network has no tanks, sources or complex nodes"),
+    ]
+    for argv, message in cases:
+        extra = ["-o", str(tmp_path / "x.json")] if argv[0] == "import" else ["--no-progress"]
+        assert water_main(["water", *argv, *extra]) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert message in err and err.startswith("paracoord: error:") and "\n" not in err
+
+
+@pytest.mark.parametrize("horizon", [str(MAX_QP_HORIZON + 1), "10000000000",
+                                     "99999999999999999999999"])
+def test_cli_qp_horizon_is_bounded(horizon, capsys):
+    # without the bound: a MemoryError, a ValueError from NumPy, or a week-plus QP
+    with pytest.raises(SystemExit) as info:
+        water_main(["water", "qp", "dwn3", "--groups", "2", "--horizon", horizon,
+                    "--no-progress"])
+    assert info.value.code == 2
+    assert f"argument --horizon: expected at most {MAX_QP_HORIZON} hours" in (
+        capsys.readouterr().err)
 
 
 # ------------------------------------------------------------------- partition
@@ -403,6 +530,7 @@ def test_load_network_source(tmp_path):
     for args, message in [
         (("nope", None), "unknown network 'nope'"),
         ((None, tmp_path / "missing.json"), "no such file"),
+        ((None, tmp_path), "is a directory, not a file"),
         ((None, path, 2), "--scale applies to generated networks"),
         ((None, None), "give a network name"),
     ]:

@@ -400,3 +400,10 @@ def test_synthetic_demand_of_an_hour_does_not_depend_on_the_length(medium):
     short = synthetic_demand(medium, 24 * 22, seed=5)
     long = synthetic_demand(medium, 24 * 30, seed=5)
     np.testing.assert_array_equal(long[: short.shape[0]], short)
+
+
+def test_a_network_without_nodes_is_refused(dwn3):
+    # It passed, and its MPC's partition failed with "n_groups must be an integer in [1, 0]".
+    empty = replace(dwn3, tanks=(), actuators=(), sources=(), complex_nodes=(), demands=())
+    with pytest.raises(NetworkError, match="no tanks, sources or complex nodes"):
+        validate_network(empty)

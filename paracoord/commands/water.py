@@ -11,8 +11,9 @@ Subcommands:
   packages (:mod:`plants.water.epanet_library`), usable by name in ``import``;
 - ``paracoord water qp NET.json|NET.inp [--groups G] [--horizon N] [--partition ...]
   [--solve centralized,parametric]``: the size of the network's MPC QP (variables,
-  constraints, coupling rows of a G-group partition) and, with ``--solve``, the time of
-  one solve per method (``coordinator.api.solve``).
+  constraints, coupling rows of a G-group partition; ``N`` at most
+  :data:`MAX_QP_HORIZON` hours, a week) and, with ``--solve``, the time of one solve
+  per method (``coordinator.api.solve``).
 
 Bad input gives one line ``paracoord: error: ...`` (or ``{"status": "error", ...}``
 with ``--json``) and exit code 2, never a traceback.
@@ -39,6 +40,10 @@ EXIT_USAGE = 2
 #: Length units accepted by ``--skeletonize`` and ``--min-diameter`` (metres per unit).
 LENGTH_UNITS = {"m": 1.0, "mm": 1e-3, "cm": 1e-2, "in": 0.0254, "ft": 0.3048}
 SOLVE_METHODS = ("centralized", "parametric", "lbfgs", "admm")
+#: Longest ``water qp --horizon`` (hours): a week of hourly steps, beyond what an
+#: operational MPC of a water network looks ahead (typically 24 to 72 h). Larger
+#: horizons only reached memory errors (10^10 h) or integer overflows in NumPy.
+MAX_QP_HORIZON = 7 * 24
 PARTITIONS = ("auto", "metis", "kl", "bfs", "tanks")
 
 
@@ -52,6 +57,16 @@ def diameter(text: str) -> float:
     value = float(match.group(1)) * LENGTH_UNITS.get(match.group(2) or "m", 1.0)
     if not value > 0:
         raise argparse.ArgumentTypeError(f"a diameter must be > 0, got {text!r}")
+    return value
+
+
+def horizon_hours(text: str) -> int:
+    """argparse type of ``water qp --horizon``: whole hours, 1 to :data:`MAX_QP_HORIZON`."""
+    value = positive_int(text)
+    if value > MAX_QP_HORIZON:
+        raise argparse.ArgumentTypeError(
+            f"expected at most {MAX_QP_HORIZON} hours (a week), got {text}"
+        )
     return value
 
 
@@ -264,14 +279,21 @@ def _format_qp(fig: dict[str, Any]) -> str:
 def _qp_network(text: str) -> Network:
     """The network of ``water qp NET``: a file, else a generated network by name."""
     from plants.water.network import NetworkError
-    from plants.water.network_source import GENERATED_NETWORKS, load_network_source
+    from plants.water.network_source import (
+        GENERATED_NETWORKS,
+        input_file_problem,
+        load_network_source,
+    )
 
-    if Path(text).is_file():
-        return load_network_source(None, text)
-    if text in GENERATED_NETWORKS:
+    path = Path(text)
+    if not path.exists() and text in GENERATED_NETWORKS:
         return load_network_source(text, None)
-    raise NetworkError(f"NET {text!r}: no such file, and not a generated network "
-                       f"({', '.join(GENERATED_NETWORKS)})")
+    problem = input_file_problem(path)
+    if problem == "no such file":
+        problem += f", and not a generated network ({', '.join(GENERATED_NETWORKS)})"
+    if problem is not None:
+        raise NetworkError(f"NET {text!r}: {problem}")
+    return load_network_source(None, text)
 
 
 def _cmd_qp(args: argparse.Namespace) -> int:
@@ -372,7 +394,8 @@ def _add_qp(sub: argparse._SubParsersAction) -> None:
                    help="paracoord-water/1 JSON, EPANET .inp, or a generated network "
                    "(dwn3, medium, barcelona)")
     p.add_argument("--groups", type=positive_int, default=8, help="local MPC agents (8)")
-    p.add_argument("--horizon", type=positive_int, default=24, help="MPC horizon, hours (24)")
+    p.add_argument("--horizon", type=horizon_hours, default=24,
+                   help=f"MPC horizon, hours (24; at most {MAX_QP_HORIZON})")
     p.add_argument("--partition", choices=PARTITIONS, default="auto",
                    help="graph partitioner (auto: METIS if installed), or 'tanks' for the "
                         "tank groups of the generated networks")

@@ -43,6 +43,11 @@ Everything the flow model cannot represent (heads, pump curves beyond two number
 controls and rules, pressure settings, emitters, ...) is listed once in the
 :class:`ImportReport`; nothing is dropped silently.
 
+What EPANET refuses and WNTR reads silently is refused too, naming the section, line
+and ID (:func:`check_inp_sections`): duplicate IDs, negative tank levels or diameters,
+tanks of diameter 0, a pattern timestep of 0. So are files without a network (empty,
+or no junctions, tanks or reservoirs) and imports that drop every node.
+
 Defaults (all in :class:`ImportOptions`, all overridable):
 
 - ``max_velocity`` = :data:`DEFAULT_MAX_VELOCITY` m/s;
@@ -105,6 +110,7 @@ __all__ = [
     "ImportReport",
     "ReportItem",
     "check_import",
+    "check_inp_sections",
     "import_inp",
     "network_from_wntr",
     "read_inp",
@@ -224,6 +230,11 @@ class ImportOptions:
 def read_inp(path: str | Path) -> tuple[Any, list[str]]:
     """Read an EPANET file with WNTR.
 
+    Before WNTR's model is used, the file's lines are checked for what EPANET refuses
+    and WNTR lets through (:func:`check_inp_sections`): duplicate IDs (EPANET error
+    215), negative tank dimensions (error 209), tanks of diameter 0 and a pattern
+    timestep of 0.
+
     Parameters
     ----------
     path : str or Path
@@ -239,20 +250,192 @@ def read_inp(path: str | Path) -> tuple[Any, list[str]]:
     Raises
     ------
     EpanetImportError
-        Missing file or a file WNTR cannot parse (the message names the file).
+        Missing, empty or non-regular file, or a file WNTR cannot parse or EPANET would
+        refuse; the message names the file and, where known, the section, line and ID.
     """
     import wntr
 
+    from plants.water.network_source import input_file_problem
+
     p = Path(path)
-    if not p.is_file():
-        raise EpanetImportError(f"{p}: no such file")
+    problem = input_file_problem(p)
+    if problem is not None:
+        raise EpanetImportError(f"{p}: {problem}")
+    # what wntr.network.WaterNetworkModel(path) does, keeping the reader: its sections
+    # hold every line with its number, also when parsing fails half-way
+    wn = wntr.network.WaterNetworkModel()
+    reader = wntr.epanet.InpFile()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            wn = wntr.network.WaterNetworkModel(str(p))
+            reader.read(str(p), wn=wn)
         except Exception as exc:  # WNTR raises many types for malformed files
-            raise EpanetImportError(f"{p}: not a readable EPANET file: {exc}") from exc
+            # a duplicate ID or a bad tank line often makes WNTR fail further on: name
+            # the cause rather than its consequence
+            try:
+                check_inp_sections(reader.sections)
+            except EpanetImportError as cause:
+                raise EpanetImportError(f"{p}: {cause}") from exc
+            raise EpanetImportError(
+                f"{p}: not a readable EPANET file: {_read_failure(p, reader, exc)}"
+            ) from exc
+    wn._inpfile = reader  # as wntr.network.io.read_inpfile leaves it
+    try:
+        check_inp_sections(reader.sections)
+    except EpanetImportError as exc:
+        raise EpanetImportError(f"{p}: {exc}") from exc
     return wn, _warning_texts(caught)
+
+
+#: Sections whose entries share EPANET's node ID space, and the link ID space.
+_NODE_SECTIONS = {"[JUNCTIONS]": "junction", "[RESERVOIRS]": "reservoir", "[TANKS]": "tank"}
+_LINK_SECTIONS = {"[PIPES]": "pipe", "[PUMPS]": "pump", "[VALVES]": "valve"}
+#: [TANKS] fields that EPANET requires to be >= 0 (error 209), by position.
+_TANK_FIELDS = {2: "initial level", 3: "minimum level", 4: "maximum level", 5: "diameter",
+                6: "minimum volume"}
+
+
+def check_inp_sections(sections: dict[str, list[tuple[int, str]]]) -> None:
+    """Refuse what EPANET refuses, or reads differently, and WNTR reads silently.
+
+    - duplicate IDs among the nodes (junctions, reservoirs, tanks) or among the links
+      (pipes, pumps, valves): EPANET error 215; WNTR keeps the last entry;
+    - a negative tank level, diameter or minimum volume: EPANET error 209; the cylinder
+      volume squares the diameter, so a negative one would pass as positive;
+    - a tank of diameter 0: EPANET makes it a fixed-level reservoir, which the flow
+      model would take for a tank that holds nothing;
+    - a ``[TIMES] Pattern Timestep`` of 0 or less: WNTR makes it 1 s, which averages every
+      pattern to a constant (EPANET silently takes 1:00 instead).
+
+    Parameters
+    ----------
+    sections : dict
+        Section name (``"[TANKS]"``) to ``(line number, line)`` pairs, as
+        ``wntr.epanet.InpFile.sections`` holds them.
+
+    Raises
+    ------
+    EpanetImportError
+        The first problem, naming the section, the line and the ID.
+    """
+    for group in (_NODE_SECTIONS, _LINK_SECTIONS):
+        first: dict[str, tuple[str, int]] = {}
+        for section, kind in group.items():
+            for lnum, words in _entries(sections, section):
+                name = words[0]
+                if name in first:
+                    other, other_line = first[name]
+                    raise EpanetImportError(
+                        f"{section} line {lnum}: duplicate ID {name!r} (the {other} at line "
+                        f"{other_line} has it; EPANET error 215)"
+                    )
+                first[name] = (kind, lnum)
+    for lnum, words in _entries(sections, "[TANKS]"):
+        for index, what in _TANK_FIELDS.items():
+            if index >= len(words):
+                break  # too few fields: WNTR's own error names the line
+            try:
+                value = float(words[index])
+            except ValueError:
+                break
+            if value < 0:
+                detail = f"{what} {words[index]} is negative (EPANET error 209)"
+            elif index == 5 and value == 0:
+                detail = (
+                    "diameter 0 (EPANET makes it a reservoir of fixed level; here it would "
+                    "hold no water): give its diameter, or list it under [RESERVOIRS]"
+                )
+            else:
+                continue
+            raise EpanetImportError(f"[TANKS] line {lnum}: tank {words[0]!r}: {detail}")
+    for lnum, words in _entries(sections, "[TIMES]"):
+        if len(words) >= 3 and [w.upper() for w in words[:2]] == ["PATTERN", "TIMESTEP"]:
+            seconds = _time_seconds(words[2])
+            if seconds is not None and seconds <= 0:
+                raise EpanetImportError(
+                    f"[TIMES] line {lnum}: Pattern Timestep {words[2]} must be positive"
+                )
+
+
+def _entries(
+    sections: dict[str, list[tuple[int, str]]], section: str
+) -> Iterable[tuple[int, list[str]]]:
+    """The ``(line number, fields)`` of a section's entries (comments cut off)."""
+    for lnum, line in sections.get(section, []):
+        words = line.split(";", 1)[0].split()
+        if words:
+            yield lnum, words
+
+
+def _time_seconds(text: str) -> float | None:
+    """A ``[TIMES]`` value in seconds as WNTR reads it (hours, or ``H:MM[:SS]``); ``None``
+    if WNTR could not read it either (its own error then names the line)."""
+    try:
+        return float(text) * SECONDS_PER_HOUR
+    except ValueError:
+        pass
+    try:
+        from wntr.epanet.io import _str_time_to_sec  # the parser WNTR's reader uses
+
+        return float(_str_time_to_sec(text))
+    except Exception:  # a WNTR without that helper, or a value it cannot read either
+        return None
+
+
+#: Sections of keywords and values rather than elements with IDs.
+_KEYWORD_SECTIONS = ("[OPTIONS]", "[TIMES]", "[REPORT]", "[ENERGY]", "[REACTIONS]")
+
+
+def _read_failure(path: Path, reader: Any, exc: BaseException) -> str:
+    """What went wrong where, for an exception of WNTR's reader.
+
+    WNTR wraps its own errors (which name the line) in a generic "error 200", and lets
+    other exceptions through bare (``KeyError: '9'``): the section and line come from
+    the traceback's innermost frame of one of the reader's ``_read_<section>`` methods,
+    which loop over ``(lnum, line)``.
+    """
+    from wntr.epanet.exceptions import EpanetException
+
+    inner: BaseException = exc
+    if isinstance(exc, EpanetException) and exc.__cause__ is not None:
+        inner = exc.__cause__
+    where = ""
+    tb = inner.__traceback__
+    while tb is not None:
+        frame = tb.tb_frame
+        if frame.f_code.co_name.startswith("_read_") and frame.f_locals.get("self") is reader:
+            section = "[" + frame.f_code.co_name.removeprefix("_read_").upper() + "]"
+            lnum, line = frame.f_locals.get("lnum"), frame.f_locals.get("line")
+            where = section if section in reader.sections else ""
+            if isinstance(lnum, int) and isinstance(line, str):
+                text = " ".join(line.split(";", 1)[0].split())
+                where = f"{where} line {lnum} ({text[:60]!r})".lstrip()
+        tb = tb.tb_next
+    if isinstance(inner, EpanetException):
+        # its message names the line already; str() of its KeyError kind adds quotes
+        what = " ".join(str(inner.args[0] if inner.args else inner).split())
+        where = where.split(" line ")[0]
+    elif reader.flow_units is None and isinstance(inner, AttributeError):
+        # WNTR converts every value from the flow units of [OPTIONS] Units; without
+        # them it fails on the first number (EPANET would assume GPM)
+        what = "the file gives no flow units: add 'Units GPM' (or LPS, CMH, ...) to [OPTIONS]"
+        if not _has_end(path):
+            what += "; it also has no [END] line: is it cut short?"
+    elif isinstance(inner, KeyError) and where.startswith(_KEYWORD_SECTIONS):
+        # a keyword WNTR looks up in an enumeration (Units FOO)
+        what = f"unknown value {inner.args[0]!r}" if inner.args else "unknown value"
+    elif isinstance(inner, KeyError):
+        what = f"ID {inner.args[0]!r} is not defined in the file" if inner.args else "unknown ID"
+    elif isinstance(inner, IndexError):
+        what = "too few fields"
+    else:
+        what = str(inner) or type(inner).__name__
+    return f"{where}: {what}" if where else what
+
+
+def _has_end(path: Path) -> bool:
+    with path.open(encoding="utf-8", errors="replace") as fh:
+        return any(line.strip().upper().startswith("[END") for line in fh)
 
 
 def _warning_texts(caught: Iterable[warnings.WarningMessage]) -> list[str]:
@@ -369,6 +552,9 @@ def network_from_wntr(
     """
     opts = options or ImportOptions()
     label = source or getattr(wn, "name", None) or "model"
+    if wn.num_nodes == 0:
+        # WNTR reads a blank file, or one with only [TITLE] or [END], as an empty model
+        raise EpanetImportError(f"{label}: no junctions, tanks or reservoirs: nothing to import")
     report = ImportReport(source=label, epanet=_counts(wn))
     if opts.skeletonize is not None:
         wn, skel_warnings = skeletonize(wn, opts.skeletonize)
@@ -409,8 +595,10 @@ def _description(label: str, opts: ImportOptions) -> str:
 def check_import(net: Network) -> None:
     """Validate an imported network, with the checks an EPANET import needs first.
 
-    Before :func:`~plants.water.network.validate_network`: every tank has a link that
-    can bring water in (else ``tank 'T' has no inflow``); after it, every hour's demand
+    Before :func:`~plants.water.network.validate_network`: the network has a node (all
+    can have been dropped as idle; the partition of no nodes would fail later with an
+    obscure message), and every tank has a link that can bring water in
+    (else ``tank 'T' has no inflow``); after it, every hour's demand
     can pass the flow limits (:func:`~plants.water.supply.check_supply`, a max-flow
     check that names the bottleneck links). Errors name the element.
 
@@ -418,6 +606,12 @@ def check_import(net: Network) -> None:
     ------
     EpanetImportError
     """
+    if not net.node_ids():
+        raise EpanetImportError(
+            "nothing left to import: no tanks, and every reservoir and junction was dropped "
+            "as idle (no link leaves a reservoir, or no junction connects to a reservoir, "
+            "tank or demand)"
+        )
     can_fill: set[str] = set()
     for a in net.actuators:
         if a.q_max > 0:

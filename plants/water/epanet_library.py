@@ -18,6 +18,7 @@ import importlib.util
 from pathlib import Path
 
 from plants.water.network import NetworkError
+from plants.water.network_source import input_file_problem
 
 #: Name -> (package, path inside the package, description).
 SHIPPED: dict[str, tuple[str, str, str]] = {
@@ -94,13 +95,16 @@ def resolve_inp(text: str) -> Path:
     Raises
     ------
     NetworkError
-        Neither an existing file nor a shipped network.
+        Neither an existing file nor a shipped network, or a path that is a directory,
+        not a regular file, or an empty file.
     """
     path = Path(text)
-    if path.is_file():
+    problem = input_file_problem(path)
+    if problem is None:
         return path
-    if text in SHIPPED:
-        return shipped_inp(text)
-    raise NetworkError(
-        f"{text}: no such file, and not a shipped network ({', '.join(SHIPPED)})"
-    )
+    if path.is_file() or text not in SHIPPED:
+        if problem == "no such file":
+            problem += f", and not a shipped network ({', '.join(SHIPPED)})"
+        # an empty file, a directory or a device: say so rather than "no such file"
+        raise NetworkError(f"{text}: {problem}")
+    return shipped_inp(text)

@@ -355,7 +355,8 @@ def _incidence(net: Network) -> Incidence:
 def validate_network(net: Network) -> None:
     """Check that ``net`` is a consistent, feasible water network.
 
-    Checks, in order: non-empty unique ids over all elements; actuators
+    Checks, in order: at least one node (tank, complex node or source); non-empty
+    unique ids over all elements; actuators
     reference known nodes, do not enter a source, do not loop, have a known
     kind and (pumps) a known tariff; demands reference a known tank or complex
     node and a known pattern and are listed by that node; tariffs and patterns
@@ -377,6 +378,10 @@ def validate_network(net: Network) -> None:
     NetworkError
         On the first problem found; the message names the element.
     """
+    if not net.node_ids():
+        # An MPC of no nodes has no variables: its partition failed with "n_groups must be
+        # an integer in [1, 0]".
+        raise NetworkError("the network has no tanks, sources or complex nodes")
     _check_ids(net)
     _check_profiles(net)
     _check_references(net)

@@ -8,6 +8,7 @@ for the generated networks, a graph partition for imported ones).
 
 from __future__ import annotations
 
+import stat
 from pathlib import Path
 
 from plants.water.fileformat import load_network
@@ -22,6 +23,37 @@ from plants.water.partition import Partition, auto_partition
 
 #: Names of the generated networks.
 GENERATED_NETWORKS = ("dwn3", "medium", "barcelona")
+
+
+def input_file_problem(path: str | Path) -> str | None:
+    """Why ``path`` cannot be read as a network file, or ``None`` if it can be opened.
+
+    Parameters
+    ----------
+    path : str or Path
+        A ``paracoord-water/1`` or EPANET file named on the command line.
+
+    Returns
+    -------
+    str or None
+        ``"no such file"``, ``"is a directory, not a file"``, ``"not a regular file"``
+        (a device or a pipe, e.g. ``/dev/null``) or ``"the file is empty"``; ``None``
+        for a non-empty regular file.
+    """
+    try:
+        st = Path(path).stat()
+    except FileNotFoundError:
+        return "no such file"
+    except OSError as exc:  # permission denied on a parent, a too-long name, ...
+        return f"cannot read it: {exc.strerror or exc}"
+    if stat.S_ISDIR(st.st_mode):
+        return "is a directory, not a file"
+    if not stat.S_ISREG(st.st_mode):
+        # /dev/null, a FIFO: reading would give nothing (or block), not a network
+        return "not a regular file"
+    if st.st_size == 0:
+        return "the file is empty"
+    return None
 
 
 def load_network_source(
@@ -62,8 +94,9 @@ def load_network_source(
         if scale is not None and scale != 1:
             raise NetworkError("--scale applies to generated networks, not to --network-file")
         path = Path(network_file)
-        if not path.is_file():
-            raise NetworkError(f"--network-file {str(path)!r}: no such file")
+        problem = input_file_problem(path)
+        if problem is not None:
+            raise NetworkError(f"--network-file {str(path)!r}: {problem}")
         if path.suffix.lower() == ".inp":
             from plants.water.epanet import import_inp
 
