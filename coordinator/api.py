@@ -60,7 +60,7 @@ def solve(
     solver : str
         Centralized solver: ``piqp``, ``proxsuite`` or ``clarabel``.
     max_iterations : int, optional
-        Round limit of the distributed methods.
+        Round limit of the distributed methods; the centralized solver's iteration limit.
     lam0 : ndarray, optional
         Warm start of the coupling multipliers (parametric, lbfgs).
     progress : callable, optional
@@ -81,7 +81,8 @@ def solve(
             raise ValueError(
                 f"unknown solver {solver!r}; choose one of {', '.join(CENTRALIZED_SOLVERS)}"
             )
-        return solve_centralized(problem, solver=solver)
+        limit = {} if max_iterations is None else {"max_iter": max_iterations}
+        return solve_centralized(problem, solver=solver, **limit)
     limit = {} if max_iterations is None else {"max_iterations": max_iterations}
     with make_transport(problem, workers) as transport:
         if method == "parametric":

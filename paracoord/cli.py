@@ -20,7 +20,7 @@ import signal
 import sys
 from collections.abc import Sequence
 
-from paracoord.cli_args import EXIT_FAILED, EXIT_USAGE, report_error
+from paracoord.cli_args import EXIT_BROKEN_PIPE, EXIT_FAILED, EXIT_USAGE, report_error
 from protocol.validation import ProblemError
 
 #: Modules adding top-level subcommands, in the order ``paracoord --help`` lists them.
@@ -89,6 +89,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("paracoord: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader of our output went away (`paracoord ... | head`): not a failure of
+        # the command. Python would report the same error again when it flushes stdout at
+        # exit, so stdout goes to /dev/null; 141 is what a shell shows for SIGPIPE.
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
     except ProblemError as err:
         return report_error(args, str(err), EXIT_USAGE)
     except Exception as err:  # last resort: one line, not a traceback

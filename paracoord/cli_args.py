@@ -13,6 +13,8 @@ from pathlib import Path
 EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_USAGE = 2
+#: Exit code when the reader of stdout went away (a shell shows 128 + SIGPIPE for it).
+EXIT_BROKEN_PIPE = 141
 
 
 def _int_within(text: str, low: int, high: float, what: str) -> int:
@@ -158,6 +160,8 @@ def guarded(fn: Callable[[argparse.Namespace], int], prog: str = "paracoord"
             return fn(args)
         except ValueError as exc:  # usage errors and the numerics' field errors
             return report_error(args, str(exc), EXIT_USAGE, prog)
+        except BrokenPipeError:
+            raise  # the reader of stdout left: paracoord.cli.main ends quietly
         except Exception as exc:
             if os.environ.get("PARACOORD_DEBUG"):
                 raise

@@ -49,6 +49,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -221,6 +222,10 @@ def load_problem(path: str | os.PathLike[str]) -> CoupledProblem:
     """
     path = Path(path)
     try:
+        mode = path.stat().st_mode
+        if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+            # /dev/zero would be read until memory runs out; a pipe (/dev/stdin) is fine.
+            raise ProblemError(f"{str(path)!r} is a device, not a problem file", "file")
         data = path.read_bytes()
     except OSError as exc:
         raise ProblemError(f"cannot read {str(path)!r}: {exc.strerror or exc}", "file") from exc

@@ -367,3 +367,35 @@ def test_a_zenoh_config_that_zenoh_cannot_read_is_refused_by_the_parser(
     assert info.value.code == 2
     err = capsys.readouterr().err
     assert "argument --config" in err and needle in err, err
+
+
+def test_output_into_a_closed_pipe_ends_quietly():
+    # `paracoord ... | head -1`: the table's write failed and printed an internal error.
+    import os
+
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        out = subprocess.run(
+            [sys.executable, "-m", "paracoord.cli", "bench", "random", "--subsystems", "2",
+             "--size", "3", "--methods", "centralized", "--no-progress"],
+            stdout=write_end, stderr=subprocess.PIPE, text=True, timeout=240)
+    finally:
+        os.close(write_end)
+    assert out.returncode == 141, out.stderr
+    assert out.stderr == ""
+
+
+def test_solve_refuses_devices_and_limits_the_centralized_iterations(tmp_path):
+    out = _run("solve", "/dev/zero")  # was read until memory ran out
+    assert out.returncode == 2 and "is a device" in out.stderr
+    path = tmp_path / "p.json"
+    save_problem(random_problem(3, 5, 2, seed=0), path)
+    out = _run("solve", str(path), "--method", "centralized", "--max-iterations", "1", "--json")
+    assert out.returncode == 1 and json.loads(out.stdout)["status"] == "max_iterations"
+
+
+@pytest.mark.parametrize("methods", ["", ","])
+def test_water_qp_solve_without_a_method_is_refused(methods):
+    out = _run("water", "qp", "dwn3", "--groups", "2", "--horizon", "4", "--solve", methods)
+    assert out.returncode == 2 and "--solve names no method" in out.stderr

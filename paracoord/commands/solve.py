@@ -61,6 +61,8 @@ def register(subparsers: Any) -> None:
                    help="agent processes (1: agents in this process)")
     p.add_argument("--tol", type=positive_float, default=1e-6,
                    help="scaled coupling tolerance of lbfgs/admm")
-    p.add_argument("--max-iterations", type=positive_int, default=None)
+    p.add_argument("--max-iterations", type=positive_int, default=None,
+                   help="round limit of the distributed methods, iteration limit of the "
+                   "centralized solver")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_solve)

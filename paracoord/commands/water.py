@@ -300,7 +300,9 @@ def _cmd_qp(args: argparse.Namespace) -> int:
     from plants.water.network import NetworkError
     from plants.water.partition import PartitionError
 
-    methods = tuple(m for m in args.solve.split(",") if m) if args.solve else ()
+    methods = tuple(m for m in args.solve.split(",") if m) if args.solve is not None else ()
+    if args.solve is not None and not methods:
+        return _error(args, f"--solve names no method; choose from {', '.join(SOLVE_METHODS)}")
     unknown = [m for m in methods if m not in SOLVE_METHODS]
     if unknown:
         return _error(
@@ -399,7 +401,7 @@ def _add_qp(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--partition", choices=PARTITIONS, default="auto",
                    help="graph partitioner (auto: METIS if installed), or 'tanks' for the "
                         "tank groups of the generated networks")
-    p.add_argument("--solve", default="", metavar="METHODS",
+    p.add_argument("--solve", default=None, metavar="METHODS",
                    help=f"comma-separated methods to time once: {','.join(SOLVE_METHODS)}")
     p.add_argument("--no-validate", action="store_true",
                    help="skip the problem validation before --solve (its convexity check "
