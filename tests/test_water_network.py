@@ -407,3 +407,11 @@ def test_a_network_without_nodes_is_refused(dwn3):
     empty = replace(dwn3, tanks=(), actuators=(), sources=(), complex_nodes=(), demands=())
     with pytest.raises(NetworkError, match="no tanks, sources or complex nodes"):
         validate_network(empty)
+
+
+def test_a_tank_that_cannot_change_its_volume_is_refused(dwn3):
+    # Its storage cost divided by 1e-9: the MPC QP's parametric solve ran out of rounds.
+    pinned = replace(dwn3, tanks=_replace_item(dwn3.tanks, 0, v_min=0.0, v_max=0.0, v_safe=0.0,
+                                               v0=0.0))
+    with pytest.raises(NetworkError, match=r"v_min = v_max = 0: a tank that cannot change"):
+        validate_network(pinned)

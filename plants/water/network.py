@@ -361,7 +361,7 @@ def validate_network(net: Network) -> None:
     kind and (pumps) a known tariff; demands reference a known tank or complex
     node and a known pattern and are listed by that node; tariffs and patterns
     are non-empty and finite (patterns non-negative); limits: ``q_min <= q_max``,
-    ``v_min <= v_max``, ``v_safe`` and ``v0`` in ``[v_min, v_max]``, source
+    ``v_min < v_max``, ``v_safe`` and ``v0`` in ``[v_min, v_max]``, source
     capacity and demand means non-negative, actuators leaving a source have
     ``q_min >= 0`` and their minimum flows fit the capacity; every source has
     an outgoing actuator; every tank and demand is reachable from a source
@@ -471,6 +471,12 @@ def _check_limits(net: Network) -> None:
             raise NetworkError(f"tank {t.id!r}: volumes must be finite")
         if t.v_min > t.v_max:
             raise NetworkError(f"tank {t.id!r}: v_min = {t.v_min:g} > v_max = {t.v_max:g}")
+        if t.v_min == t.v_max:
+            # Its storage cost divides by v_max - v_min: a Hessian entry of 1e9 or more,
+            # beside entries near 1, which the parametric solve did not finish in 500 rounds.
+            raise NetworkError(f"tank {t.id!r}: v_min = v_max = {t.v_min:g}: a tank that "
+                               "cannot change its volume stores nothing (make it a complex "
+                               "node)")
         if not t.v_min <= t.v_safe <= t.v_max:
             raise NetworkError(
                 f"tank {t.id!r}: safety volume {t.v_safe:g} outside [v_min, v_max] = "
