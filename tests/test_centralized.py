@@ -119,19 +119,39 @@ def test_solvers_agree(kind: str, seed: int) -> None:
         np.testing.assert_allclose(r.lam, lam_ref, atol=1e-3, err_msg=solver)
 
 
-@pytest.mark.timeout(30, method="thread")  # a hang inside the C++ solve ignores SIGALRM
+_PROXSUITE_IN_A_CHILD = """
+import json, sys
+from coordinator.baselines.centralized import solve_centralized
+from plants.random_qp import random_problem
+shape, seed = json.loads(sys.argv[1])
+r = solve_centralized(random_problem(*shape, seed=seed, kind="zero_hessian"), "proxsuite")
+print(json.dumps({"status": r.status, "objective": r.objective,
+                  "coupling_residual": r.coupling_residual, "message": r.message}))
+"""
+
+
 @pytest.mark.parametrize(("shape", "seed"), [((5, 23, 5), 8565), ((6, 28, 1), 155)])
 def test_proxsuite_on_zero_hessian_instances_agrees_with_piqp(
     shape: tuple[int, int, int], seed: int
 ) -> None:
     # ProxQP's sparse back end never returned on the first instance and called the
-    # second one infeasible: small problems go to its dense back end.
-    p = random_problem(*shape, seed=seed, kind="zero_hessian")
-    ref = solve_centralized(p, "piqp", tol=1e-10)
-    r = solve_centralized(p, "proxsuite")
-    assert ref.status == "optimal" and r.status == "optimal", (r.status, r.message)
-    assert abs(r.objective - ref.objective) <= 1e-8 * max(1.0, abs(ref.objective))
-    assert r.coupling_residual < 1e-8
+    # second one infeasible: small problems go to its dense back end. The solve runs in a
+    # child process: a loop inside ProxQP holds the GIL, so no timeout of this process
+    # could end it.
+    import json
+    import subprocess
+    import sys
+
+    child = subprocess.run([sys.executable, "-c", _PROXSUITE_IN_A_CHILD,
+                            json.dumps([list(shape), seed])],
+                           capture_output=True, text=True, timeout=60)
+    assert child.returncode == 0, child.stderr
+    r = json.loads(child.stdout)
+    ref = solve_centralized(random_problem(*shape, seed=seed, kind="zero_hessian"), "piqp",
+                            tol=1e-10)
+    assert ref.status == "optimal" and r["status"] == "optimal", r
+    assert abs(r["objective"] - ref.objective) <= 1e-8 * max(1.0, abs(ref.objective))
+    assert r["coupling_residual"] < 1e-8
 
 
 @pytest.mark.parametrize("dense_entries", [0, 10**9])
