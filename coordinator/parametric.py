@@ -167,20 +167,26 @@ class _Counters:
 
 
 def _equal_steps(rounds: list[dict[str, PrimalReport]]) -> bool:
-    """Three proximal rounds whose solutions step by the same nonzero ``d`` with the same
-    cost decrease (the candidate of a descent ray)."""
+    """Three proximal rounds whose solutions step along the same nonzero direction, the
+    second step ``r`` times the first with ``r`` times its cost decrease (the candidate of
+    a descent ray; ``r`` is 1, or 2 once the agents place their centres ahead of a
+    solution that slides, :meth:`agents.qp.local_agent.LocalAgent.recenter`)."""
     if len(rounds) < 3:
         return False
     names = list(rounds[0])
     xs = [np.concatenate([r[n].x for n in names]) for r in rounds]
     costs = [sum(r[n].objective for n in names) for r in rounds]
     d1, d2 = xs[1] - xs[0], xs[2] - xs[1]
+    step1 = float(np.max(np.abs(d1), initial=0.0))
     step = float(np.max(np.abs(d2), initial=0.0))
     scale = 1.0 + float(np.max(np.abs(xs[2]), initial=0.0))
+    if not (step > 1e-6 * scale and step1 > 0.0):
+        return False
+    ratio = step / step1
     drop1, drop2 = costs[1] - costs[0], costs[2] - costs[1]
     cost_scale = 1.0 + abs(costs[2])
-    return (step > 1e-6 * scale and float(np.max(np.abs(d2 - d1))) <= 1e-6 * step
-            and drop2 < -1e-9 * cost_scale and abs(drop2 - drop1) <= 1e-6 * abs(drop2))
+    return (float(np.max(np.abs(d2 - ratio * d1))) <= 1e-6 * step
+            and drop2 < -1e-9 * cost_scale and abs(drop2 - ratio * drop1) <= 1e-6 * abs(drop2))
 
 
 class _InfeasibleError(Exception):
@@ -507,12 +513,14 @@ class ParametricCoordinator:
                     break
                 ray.append(reports)
                 if self._is_unbounded_ray(ray[-3:]):
-                    return self._finish(
+                    result = self._finish(
                         "unbounded", lam, reports, counters, start,
                         "the cost has no lower bound: the agents' solutions step along a ray "
                         "d that every agent certifies as a recession direction of its "
                         "constraints with H d = 0, that keeps the coupling (sum M d = 0), and "
                         "along which the cost falls")
+                    result.info["proximal_rounds"] = prox_rounds
+                    return result
                 if prox_rounds >= self.settings.max_prox_rounds:
                     return self._finish("max_iterations", lam, reports, counters, start,
                                         f"proximal rounds did not settle after {prox_rounds}")

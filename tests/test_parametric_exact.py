@@ -43,6 +43,9 @@ def _solve(problem):
 # oracle leaves singular Hessians to PIQP and Clarabel.
 @example(subsystems=6, size=28, coupling=1, seed=155, kind="zero_hessian")
 @example(subsystems=5, size=23, coupling=5, seed=8565, kind="zero_hessian")
+# One agent's solution slid down a face of constant slope by one proximal move a round:
+# 132 rounds, beyond the limit of 100, until its centre went ahead by doubling strides.
+@example(subsystems=4, size=20, coupling=4, seed=3584, kind="zero_hessian")
 def test_parametric_matches_centralized(subsystems, size, coupling, seed, kind):
     problem = random_problem(subsystems, size, coupling, seed=seed, kind=kind)
     reference = oracle(problem)
@@ -192,3 +195,21 @@ def test_large_costs_give_large_multipliers_not_an_infeasibility_verdict(cost):
     assert r.status == "optimal", (r.status, r.message)
     assert r.x[0] == pytest.approx([0.5], abs=1e-9) and r.x[1] == pytest.approx([0.0], abs=0)
     assert r.lam[0] == pytest.approx(-(cost + 0.5), rel=1e-12)
+
+
+@pytest.mark.parametrize("coupled", [False, True])
+def test_a_cost_without_lower_bound_is_reported_unbounded(coupled):
+    # Zero Hessians and free variables: min x + y with x - y = 0 (coupled: both fall along
+    # x = y = -t), or min y with y not coupled at all. The test's own ray: feasible for
+    # every t and the cost falls without bound.
+    a = make_subproblem("a", np.zeros((1, 1)), [1.0], np.eye(1))
+    b = make_subproblem("b", np.zeros((1, 1)), [1.0], -np.eye(1) if coupled else np.zeros((1, 1)))
+    p = CoupledProblem([a, b], np.array([0.0 if coupled else 0.5]))
+    for t in (1.0, 1e6):
+        x = [np.array([-t]) if coupled else np.array([0.5]), np.array([-t])]
+        assert np.allclose(p.coupling_residual(x), 0.0) and p.objective(x) <= 1.0 - t
+    r = solve_parametric(InProcessTransport(p), p.n)
+    assert r.status == "unbounded", (r.status, r.message)
+    # Found by the first three proximal steps (x, 2x, 4x once the centre goes ahead of the
+    # sliding solution), not after the stride stops doubling.
+    assert r.info["proximal_rounds"] == 3

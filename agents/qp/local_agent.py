@@ -26,9 +26,9 @@ singular the agent adds a proximal term ``eps/2 |x - x_c|^2`` with
 ``eps = prox_eps * max(1, max|diag H|)`` and centre ``x_c`` (initially 0). Every
 piece is then exact for the regularized problem. The coordinator removes the
 regularization by proximal-point iterations: after each exact solve it calls
-:meth:`LocalAgent.recenter` (centre := solution) and solves again, warm
-started, until the centre stops moving; a fixed point is an exact minimizer of
-the original problem.
+:meth:`LocalAgent.recenter` (centre := solution, or further along a move that
+repeats) and solves again, warm started, until the centre stops moving; a fixed
+point is an exact minimizer of the original problem.
 """
 
 from __future__ import annotations
@@ -82,6 +82,12 @@ class AgentSettings:
     shifted_start_kinks: int | None = 0
 
 
+#: Relative difference below which two proximal moves count as the same move.
+_SLIDE_TOL = 1e-6
+#: Largest number of moves the proximal centre is placed ahead of a sliding solution.
+_MAX_STRIDE = 1024
+
+
 def _diagonal_scale(H: sp.spmatrix) -> float:
     """``max |diag H|`` (1 for an empty or zero diagonal).
 
@@ -133,6 +139,10 @@ class LocalAgent:
         self._qp = LocalQP(self._Hreg, self._M, subproblem.Aeq, subproblem.beq, subproblem.A,
                            subproblem.b, subproblem.lb, subproblem.ub)
         self._centre = np.zeros(n)
+        # The last proximal move (solution minus its centre) and how far the centre was
+        # then placed ahead of the solution along it, in moves (see recenter).
+        self._last_move: np.ndarray | None = None
+        self._stride = 1
         self._set_linear_cost()
         self._solver = self._new_solver(self._qp)
         self._lam: np.ndarray | None = None
@@ -371,7 +381,8 @@ class LocalAgent:
                          gradient=self._M @ x, x=x)
 
     def recenter(self) -> float:
-        """Move the proximal centre to the last primal solution.
+        """Move the proximal centre to the last primal solution, or ahead of it along a
+        move that repeats (a solution sliding down a face of constant slope).
 
         Returns
         -------
@@ -380,8 +391,20 @@ class LocalAgent:
         """
         if not self.regularized or self._last_x is None:
             return 0.0
-        step = float(np.max(np.abs(self._last_x - self._centre), initial=0.0))
-        self._centre = self._last_x.copy()
+        move = self._last_x - self._centre
+        step = float(np.max(np.abs(move), initial=0.0))
+        last = self._last_move
+        # The same move again: the solution slides along a face where the cost falls at a
+        # constant slope, one move of |slope|/eps a round. The centre then goes ahead of
+        # the solution by a doubling number of moves (at most _MAX_STRIDE), so the slide
+        # takes a logarithmic number of rounds; any other move puts it back on the
+        # solution. Where the centre settles, on the solution, is what makes the answer
+        # exact, not the path.
+        sliding = (last is not None and step > 0.0
+                   and float(np.max(np.abs(move - last))) <= _SLIDE_TOL * step)
+        self._stride = min(2 * self._stride, _MAX_STRIDE) if sliding else 1
+        self._last_move = move
+        self._centre = self._last_x + (self._stride - 1) * move
         self._set_linear_cost()
         self._pending = None
         return step
@@ -481,6 +504,8 @@ class LocalAgent:
                              "which variables are fixed; assign the subproblem again")
         self.subproblem = new
         self._f = new.f
+        # A new problem: its first proximal move says nothing of a slide in the old one.
+        self._last_move, self._stride = None, 1
         self._set_linear_cost()
         self._solver.set_bounds(bl, bu)
         if shift is not None:
