@@ -35,6 +35,8 @@ from coordinator.transport import AgentTransport
 
 #: How far from 1 the last step may be and still count as the (undamped) Newton step.
 _NEWTON_STEP_TOL = 1e-6
+# Part of a proximal step below which an agent's move counts as rounding (unbounded rays).
+_RAY_NOISE = 1e-6
 # Factor by which the multiplier size that triggers a certificate request grows after one.
 _DIVERGENCE_GROWTH = 1e3
 
@@ -547,8 +549,9 @@ class ParametricCoordinator:
         """Whether the last proximal steps certify a primal ray of unbounded descent.
 
         Candidate: equal steps with equal cost drops (:func:`_equal_steps`).
-        Certificate: every agent confirms its part ``d_i`` is a recession
-        direction of its constraints with ``H_i d_i = 0`` (method ``ray``), and
+        Certificate: every agent whose part ``d_i`` is more than a millionth of the step
+        confirms it is a recession direction of its constraints with ``H_i d_i = 0``
+        (method ``ray``), and
         ``sum M_i d_i = 0`` from the reported coupling images. From the current
         feasible point every ``x + t d`` is then feasible and the cost, linear
         along ``d``, falls without bound.
@@ -566,7 +569,11 @@ class ParametricCoordinator:
         step = max(float(np.max(np.abs(v), initial=0.0)) for v in d.values())
         if float(np.max(np.abs(coupling), initial=0.0)) > 1e-8 * (step + size):
             return False
-        moving = {n: (v,) for n, v in d.items() if np.any(v != 0.0)}
+        # An agent whose part is below a millionth of the step only follows the others at
+        # the rounding of their solves (1e-8 of it with a centre ahead of a sliding
+        # solution): its part of the ray is zero.
+        moving = {n: (v,) for n, v in d.items()
+                  if float(np.max(np.abs(v), initial=0.0)) > _RAY_NOISE * step}
         violations = self.transport.call("ray", moving)
         return all(v <= 1e-9 for v in violations.values())
 

@@ -15,6 +15,7 @@ import pytest
 from agents.qp.fallback import LocalPlan, advance_plan, shift_variables
 from agents.qp.piece import DualPiece, DualTrace, PrimalReport
 from agents.qp.server import AgentServer
+from coordinator.baselines.centralized import solve_centralized
 from coordinator.bus_transport import assign_problem, update_problem
 from coordinator.client import Client
 from coordinator.parametric import solve_parametric
@@ -244,6 +245,20 @@ def test_unbounded_cost_is_certified_by_the_agents():
     problem = _free_first(random_problem(2, 5, 3, seed=1))
     res = solve_parametric(InProcessTransport(problem), problem.n)
     assert res.status == "unbounded" and "recession" in res.message
+
+
+@pytest.mark.parametrize(("subsystems", "size", "coupling", "seed", "kind"), [
+    (2, 3, 2, 433126, "mixed"), (4, 9, 1, 113672, "psd"), (3, 9, 4, 218715, "psd"),
+    (3, 10, 5, 657652, "mixed"),
+])
+def test_unbounded_cost_is_certified_beside_agents_that_follow_at_rounding(
+        subsystems, size, coupling, seed, kind):
+    # The other agents' solutions moved by 1e-8 of the step at the rounding of their
+    # solves, and their ray check failed: max_iterations after 100 proximal rounds.
+    problem = _free_first(random_problem(subsystems, size, coupling, seed=seed, kind=kind))
+    assert solve_centralized(problem, "piqp").status == "unbounded"
+    res = solve_parametric(InProcessTransport(problem), problem.n)
+    assert res.status == "unbounded" and "recession" in res.message, res.message
 
 
 def test_far_but_bounded_optimum_is_not_called_unbounded():

@@ -46,6 +46,9 @@ def _solve(problem):
 # One agent's solution slid down a face of constant slope by one proximal move a round:
 # 132 rounds, beyond the limit of 100, until its centre went ahead by doubling strides.
 @example(subsystems=4, size=20, coupling=4, seed=3584, kind="zero_hessian")
+# Proximal rounds converging linearly (a move 0.7 to 0.8 of the last): 100 were not enough
+# until the centre went to the limit of the series.
+@example(subsystems=5, size=19, coupling=2, seed=448665, kind="zero_hessian")
 def test_parametric_matches_centralized(subsystems, size, coupling, seed, kind):
     problem = random_problem(subsystems, size, coupling, seed=seed, kind=kind)
     reference = oracle(problem)
@@ -213,3 +216,14 @@ def test_a_cost_without_lower_bound_is_reported_unbounded(coupled):
     # Found by the first three proximal steps (x, 2x, 4x once the centre goes ahead of the
     # sliding solution), not after the stride stops doubling.
     assert r.info["proximal_rounds"] == 3
+
+
+@pytest.mark.parametrize(("subsystems", "size", "coupling", "seed"),
+                         [(6, 9, 3, 751861), (5, 8, 2, 556934)])
+def test_linearly_converging_proximal_rounds_are_extrapolated(subsystems, size, coupling, seed):
+    # One agent's proximal moves shrank by 0.68 to 0.79 a round: 45 and 63 rounds with the
+    # centre on the solution, 15 and 10 with it at the limit of the series.
+    problem = random_problem(subsystems, size, coupling, seed=seed, kind="psd")
+    result = _solve(problem)
+    assert_matches(result, oracle(problem), compare_x=False)
+    assert result.info["proximal_rounds"] <= 20

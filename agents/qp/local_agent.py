@@ -84,8 +84,24 @@ class AgentSettings:
 
 #: Relative difference below which two proximal moves count as the same move.
 _SLIDE_TOL = 1e-6
+#: Relative distance from the last move's line below which a shorter move counts as a
+#: step of a geometric series (the proximal rounds' linear convergence).
+_GEOMETRIC_TOL = 1e-2
+#: Largest ratio of such a series that the centre extrapolates (9 moves ahead): nearer 1 a
+#: turning move is a slide (an unbounded one among them), not a converging series.
+_MAX_GEOMETRIC_RATIO = 0.9
 #: Largest number of moves the proximal centre is placed ahead of a sliding solution.
 _MAX_STRIDE = 1024
+
+
+def _move_ratio(move: np.ndarray, last: np.ndarray | None, step: float) -> tuple[float, float]:
+    """``r`` with ``move`` close to ``r last``, and how close: ``max|move - r last|`` over
+    ``max|move|`` (``(0, inf)`` without a last move)."""
+    if last is None or step == 0.0:
+        return 0.0, np.inf
+    norm = float(last @ last)
+    ratio = float(move @ last) / norm if norm > 0.0 else 0.0
+    return ratio, float(np.max(np.abs(move - ratio * last))) / step
 
 
 def _diagonal_scale(H: sp.spmatrix) -> float:
@@ -393,18 +409,28 @@ class LocalAgent:
             return 0.0
         move = self._last_x - self._centre
         step = float(np.max(np.abs(move), initial=0.0))
-        last = self._last_move
-        # The same move again: the solution slides along a face where the cost falls at a
-        # constant slope, one move of |slope|/eps a round. The centre then goes ahead of
-        # the solution by a doubling number of moves (at most _MAX_STRIDE), so the slide
-        # takes a logarithmic number of rounds; any other move puts it back on the
-        # solution. Where the centre settles, on the solution, is what makes the answer
-        # exact, not the path.
-        sliding = (last is not None and step > 0.0
-                   and float(np.max(np.abs(move - last))) <= _SLIDE_TOL * step)
-        self._stride = min(2 * self._stride, _MAX_STRIDE) if sliding else 1
+        ratio, off = _move_ratio(move, self._last_move, step)
+        # Where the centre settles, on the solution, is what makes the answer exact, not
+        # the path: a move along the last one goes ahead of the solution.
+        # - The same move again (ratio 1): the solution slides along a face where the cost
+        #   falls at a constant slope, one move of |slope|/eps a round. The centre goes
+        #   ahead by a doubling number of moves (at most _MAX_STRIDE): the slide takes a
+        #   logarithmic number of rounds.
+        # - A move shrunk by a constant ratio r < 1: the proximal rounds converge
+        #   linearly (r near 1 where the curvature along the move is small next to eps),
+        #   their direction turning a little as the other agents move. The centre goes to
+        #   the limit of that geometric series, r / (1 - r) moves ahead.
+        # Any other move puts the centre on the solution.
+        ahead = 0.0
+        if ratio >= 1.0 - _SLIDE_TOL and off <= _SLIDE_TOL:
+            self._stride = min(2 * self._stride, _MAX_STRIDE)
+            ahead = self._stride - 1.0
+        else:
+            self._stride = 1
+            if 0.0 < ratio <= _MAX_GEOMETRIC_RATIO and off <= _GEOMETRIC_TOL:
+                ahead = ratio / (1.0 - ratio)
         self._last_move = move
-        self._centre = self._last_x + (self._stride - 1) * move
+        self._centre = self._last_x + ahead * move
         self._set_linear_cost()
         self._pending = None
         return step
