@@ -99,10 +99,15 @@ class AgentTransport(ABC):
 def _dispatch(agent: LocalAgent, method: str, args: Sequence[Any]) -> Any:
     if method not in AGENT_METHODS:
         raise AgentError(agent.name, "protocol", f"unknown method {method!r}")
-    if method == "update":
-        (vectors,) = args
-        return agent.update_vectors(**vectors)
-    return getattr(agent, method)(*args)
+    try:
+        if method == "update":
+            (vectors,) = args
+            return agent.update_vectors(**vectors)
+        return getattr(agent, method)(*args)
+    except AgentError:
+        raise
+    except Exception as err:  # as an agent process answers it over the bus: an error reply
+        raise AgentError(agent.name, "internal", f"{type(err).__name__}: {err}") from err
 
 
 class InProcessTransport(AgentTransport):

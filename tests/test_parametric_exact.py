@@ -9,6 +9,7 @@ import pytest
 from hypothesis import example, given
 from hypothesis import strategies as st
 
+from coordinator.baselines.centralized import solve_centralized
 from coordinator.parametric import ParametricSettings, solve_parametric
 from coordinator.transport import InProcessTransport
 from plants.random_qp import FEASIBLE_KINDS, random_problem
@@ -227,3 +228,33 @@ def test_linearly_converging_proximal_rounds_are_extrapolated(subsystems, size, 
     result = _solve(problem)
     assert_matches(result, oracle(problem), compare_x=False)
     assert result.info["proximal_rounds"] <= 20
+
+
+def _hessians_scaled(problem, factor):
+    return CoupledProblem([dataclasses.replace(s, H=s.H * factor) for s in problem.subproblems],
+                          problem.n)
+
+
+@pytest.mark.parametrize(("kind", "subsystems", "size", "coupling", "seed"),
+                         [("weakly_active", 5, 2, 7, 33061), ("mixed", 8, 2, 3, 534881),
+                          ("equality", 2, 27, 7, 968270)])
+def test_hessians_far_below_the_rows_are_no_infeasibility(kind, subsystems, size, coupling,
+                                                          seed):
+    # H times 1e-6: PIQP's default certificate called an agent's strongly convex QP
+    # unbounded, and the agent reported its constraints infeasible.
+    problem = _hessians_scaled(random_problem(subsystems, size, coupling, seed=seed, kind=kind),
+                               1e-6)
+    reference = solve_centralized(problem, "clarabel", tol=1e-10)
+    result = _solve(problem)
+    assert reference.status == "optimal" and result.status == "optimal", result.message
+    assert abs(result.objective - reference.objective) <= 1e-8 * (1 + abs(reference.objective))
+
+
+def test_an_exception_inside_an_agent_is_an_error_status_not_a_traceback():
+    # H times 1e6: a dependent active set raised SingularActiveSetError out of the solve.
+    problem = _hessians_scaled(random_problem(8, 4, 5, seed=911419, kind="weakly_active"), 1e6)
+    result = _solve(problem)
+    if result.status == "optimal":
+        assert_matches(result, oracle(problem), compare_x=False)
+    else:
+        assert result.status == "error" and "internal" in result.message, result.message

@@ -11,7 +11,8 @@ class AgentError(RuntimeError):
     agent : str
         Name of the agent.
     kind : str
-        ``"infeasible"``, ``"solver"``, ``"timeout"`` or ``"protocol"``.
+        ``"infeasible"``, ``"solver"``, ``"timeout"``, ``"protocol"`` or ``"internal"``
+        (an exception inside the agent: what an agent process replies over the bus).
     detail : str
         Human-readable explanation.
     """

@@ -455,6 +455,13 @@ class PathSolver:
                 # without, 17 with) need PIQP's cost scaling; kept from then on.
                 self._ipm = self._new_ipm(g, scale_cost=True)
                 status = self._ipm_solve(tol)
+            if status == piqp.PIQP_DUAL_INFEASIBLE and not self._tight_certificates:
+                # The local QP is strongly convex, never unbounded: with a Hessian of 1e-6
+                # beside costs of 1 its minimizer lies far out, and PIQP's default
+                # certificate (1e-4) took that for a ray. Tight certificates, kept.
+                self._tight_certificates = True
+                _tighten_certificates(self._ipm.settings)
+                status = self._ipm_solve(tol)
             if status == piqp.PIQP_PRIMAL_INFEASIBLE and not self._tight_certificates:
                 # PIQP accepts an infeasibility certificate at 1e-4 by default, and a badly
                 # scaled row (1.5e-5 x <= 4.6e-7) made it call a feasible set infeasible.
@@ -466,8 +473,15 @@ class PathSolver:
                 status = self._ipm_solve(tol)
         finally:
             self.stats.interior_point_s += time.process_time() - t0
-        if status in (piqp.PIQP_PRIMAL_INFEASIBLE, piqp.PIQP_DUAL_INFEASIBLE):
+        if status == piqp.PIQP_PRIMAL_INFEASIBLE and not _feasible(qp, self.bl, self.bu):
             raise AgentError(self.name, "infeasible", "local constraints are infeasible")
+        if status in (piqp.PIQP_PRIMAL_INFEASIBLE, piqp.PIQP_DUAL_INFEASIBLE):
+            # The local QP is strongly convex (a singular Hessian has its proximal term)
+            # and, by the LP, feasible: PIQP's verdict is a numerical failure (Hessians of
+            # 1e-6 next to constraint rows of 1), not a certificate.
+            verdict = "infeasible" if status == piqp.PIQP_PRIMAL_INFEASIBLE else "unbounded"
+            raise AgentError(self.name, "solver", "the interior-point solver called a "
+                             f"feasible, strongly convex local QP {verdict}")
         if status != piqp.PIQP_SOLVED:
             raise AgentError(self.name, "solver", f"interior-point solver failed ({status})")
         res = self._ipm.result
