@@ -7,7 +7,7 @@ import json
 import math
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 EXIT_OK = 0
@@ -17,7 +17,22 @@ EXIT_USAGE = 2
 EXIT_BROKEN_PIPE = 141
 
 
-def _int_within(text: str, low: int, high: float, what: str) -> int:
+def int_within(text: str, low: int, high: float, what: str) -> int:
+    """``text`` as an integer in ``[low, high]``, else an argparse error ``expected WHAT``.
+
+    Parameters
+    ----------
+    text : str
+        The flag's value.
+    low, high : int, float
+        The bounds (``high`` may be ``math.inf``).
+    what : str
+        What the flag takes, for the message (``"a port number (1-65535)"``).
+
+    Returns
+    -------
+    int
+    """
     try:
         value = int(text)
     except ValueError as err:
@@ -29,17 +44,17 @@ def _int_within(text: str, low: int, high: float, what: str) -> int:
 
 def positive_int(text: str) -> int:
     """argparse type: an integer >= 1."""
-    return _int_within(text, 1, math.inf, "a positive integer")
+    return int_within(text, 1, math.inf, "a positive integer")
 
 
 def nonnegative_int(text: str) -> int:
     """argparse type: an integer >= 0."""
-    return _int_within(text, 0, math.inf, "an integer >= 0")
+    return int_within(text, 0, math.inf, "an integer >= 0")
 
 
 def port_number(text: str) -> int:
     """argparse type: a TCP port, 1 to 65535."""
-    return _int_within(text, 1, 65535, "a port number (1-65535)")
+    return int_within(text, 1, 65535, "a port number (1-65535)")
 
 
 def _finite_float(text: str, what: str) -> float:
@@ -96,6 +111,39 @@ def int_list(text: str) -> list[int]:
     if not values or min(values) < 1:
         raise argparse.ArgumentTypeError(f"expected positive integers: {text}")
     return values
+
+
+def method_list(text: str, choices: Sequence[str], flag: str) -> tuple[str, ...]:
+    """The comma-separated method names of ``flag`` (``--methods``, ``--solve``).
+
+    Parameters
+    ----------
+    text : str
+        The flag's value; empty items between commas are ignored.
+    choices : sequence of str
+        The methods the command knows.
+    flag : str
+        The flag, for the message.
+
+    Returns
+    -------
+    tuple of str
+        At least one name, each one of ``choices``.
+
+    Raises
+    ------
+    ValueError
+        No name at all (an empty list would run nothing, or only a default), or an
+        unknown one.
+    """
+    methods = tuple(m for m in text.split(",") if m)
+    known = ", ".join(choices)
+    if not methods:
+        raise ValueError(f"{flag} names no method; choose from {known}")
+    unknown = [m for m in methods if m not in choices]
+    if unknown:
+        raise ValueError(f"{flag}: unknown method(s) {', '.join(unknown)}; choose from {known}")
+    return methods
 
 
 def writable_directory(text: str) -> str:

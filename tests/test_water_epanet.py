@@ -337,7 +337,7 @@ def test_cli_qp_horizon_is_bounded(horizon, capsys):
         water_main(["water", "qp", "dwn3", "--groups", "2", "--horizon", horizon,
                     "--no-progress"])
     assert info.value.code == 2
-    assert f"argument --horizon: expected at most {MAX_QP_HORIZON} hours" in (
+    assert f"argument --horizon: expected whole hours from 1 to {MAX_QP_HORIZON}" in (
         capsys.readouterr().err)
 
 

@@ -206,14 +206,12 @@ def print_report(report: dict[str, Any], as_json: bool) -> None:
 
 
 def _cmd_bench_random(args: Any) -> int:
-    from paracoord.cli_args import EXIT_OK, EXIT_USAGE, report_error
+    from paracoord.cli_args import EXIT_OK, EXIT_USAGE, method_list, report_error
 
-    methods = tuple(m for m in args.methods.split(",") if m)
-    unknown = [m for m in methods if m not in BENCH_METHODS]
-    if unknown:
-        return report_error(args, f"unknown method(s): {', '.join(unknown)}", EXIT_USAGE)
-    if not methods:
-        return report_error(args, "--methods names no method", EXIT_USAGE)
+    try:
+        methods = method_list(args.methods, BENCH_METHODS, "--methods")
+    except ValueError as err:
+        return report_error(args, str(err), EXIT_USAGE)
     largest = max(args.subsystems) * args.size
     if largest > MAX_VARIABLES or (args.coupling or 0) > MAX_VARIABLES:
         return report_error(args, f"{max(args.subsystems)} subsystems of {args.size} variables "

@@ -52,6 +52,7 @@ from coordinator.transport import AgentTransport, InProcessTransport, ProcessPoo
 from paracoord.bench.random_qp import machine_description
 from paracoord.cli_args import (
     int_list,
+    method_list,
     nonnegative_int,
     positive_float,
     positive_int,
@@ -744,9 +745,7 @@ def _config_from_args(args: argparse.Namespace) -> WaterBenchConfig:
     if scaled and args.network not in (None, "barcelona"):
         raise ValueError("--scale and --scale-sweep copy the generated Barcelona-size "
                          f"network; --network {args.network} does not apply")
-    methods = tuple(m for m in args.methods.split(",") if m)
-    if not methods:
-        raise ValueError("--methods names no method")
+    methods = method_list(args.methods, METHODS, "--methods")
     if "centralized" not in methods:
         methods = ("centralized", *methods)
     return WaterBenchConfig(
@@ -769,9 +768,6 @@ def _config_from_args(args: argparse.Namespace) -> WaterBenchConfig:
 def _cmd_bench_water(args: argparse.Namespace) -> int:
     try:
         cfg = _config_from_args(args)
-        unknown = [m for m in cfg.methods if m not in METHODS]
-        if unknown:
-            raise ValueError(f"unknown method(s): {', '.join(unknown)}")
         if args.scale_sweep:
             report = run_scale_sweep(cfg, args.scale_sweep)
             raws = None

@@ -35,7 +35,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from paracoord.cli_args import port_number, positive_int, positive_seconds
+from paracoord.cli_args import int_within, port_number, positive_seconds
 from protocol.bus.security import Bundle, SecurityError, build_bundle, parse_roles
 from protocol.bus.zenoh_bus import zenoh_config_file
 
@@ -85,11 +85,7 @@ def _split(items: list[str] | None) -> list[str]:
 
 def _validity_days(text: str) -> int:
     """argparse type: a certificate validity in days, 1 to :data:`MAX_DAYS`."""
-    days = positive_int(text)
-    if days > MAX_DAYS:
-        raise argparse.ArgumentTypeError(
-            f"expected a number of days from 1 to {MAX_DAYS}, got {text}")
-    return days
+    return int_within(text, 1, MAX_DAYS, f"a number of days from 1 to {MAX_DAYS}")
 
 
 def _is_host_name(name: str) -> bool:

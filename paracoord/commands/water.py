@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from paracoord.cli_args import output_file, positive_int
+from paracoord.cli_args import int_within, method_list, output_file, positive_int
 
 if TYPE_CHECKING:
     from plants.water.network import Network
@@ -62,12 +62,8 @@ def diameter(text: str) -> float:
 
 def horizon_hours(text: str) -> int:
     """argparse type of ``water qp --horizon``: whole hours, 1 to :data:`MAX_QP_HORIZON`."""
-    value = positive_int(text)
-    if value > MAX_QP_HORIZON:
-        raise argparse.ArgumentTypeError(
-            f"expected at most {MAX_QP_HORIZON} hours (a week), got {text}"
-        )
-    return value
+    return int_within(text, 1, MAX_QP_HORIZON,
+                      f"whole hours from 1 to {MAX_QP_HORIZON} (a week)")
 
 
 def _number(text: str) -> float:
@@ -300,14 +296,10 @@ def _cmd_qp(args: argparse.Namespace) -> int:
     from plants.water.network import NetworkError
     from plants.water.partition import PartitionError
 
-    methods = tuple(m for m in args.solve.split(",") if m) if args.solve is not None else ()
-    if args.solve is not None and not methods:
-        return _error(args, f"--solve names no method; choose from {', '.join(SOLVE_METHODS)}")
-    unknown = [m for m in methods if m not in SOLVE_METHODS]
-    if unknown:
-        return _error(
-            args, f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(SOLVE_METHODS)}"
-        )
+    try:
+        methods = () if args.solve is None else method_list(args.solve, SOLVE_METHODS, "--solve")
+    except ValueError as err:
+        return _error(args, str(err))
     try:
         net = _qp_network(args.network_file)
         fig = qp_figures(
