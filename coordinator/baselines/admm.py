@@ -144,6 +144,7 @@ def solve_admm(
     lam = np.zeros(n.shape[0])
     for nm in names:
         lam[rows[nm]] = rho * u[nm]
+    message = ""
     if unsettled:
         message = unsettled_message(prox_rounds)
     elif not converged:
@@ -158,6 +159,6 @@ def solve_admm(
         effective_iterations=float(rounds),
         solve_time_s=time.perf_counter() - start,
         coupling_residual=coupling,
-        message="" if converged else message,
+        message=message,
         info={"rho": rho},
     )
