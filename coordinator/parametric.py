@@ -30,6 +30,7 @@ import scipy.sparse as sp
 from agents.qp.errors import AgentError
 from agents.qp.piece import DualPiece, DualTrace, PrimalReport
 from coordinator.dual_model import DualModel, flat_rows, newton_direction
+from coordinator.infeasibility import farkas_certificate
 from coordinator.result import SolveResult
 from coordinator.transport import AgentTransport
 
@@ -424,32 +425,19 @@ class ParametricCoordinator:
         return True
 
     def _certify_infeasible(self, lam: np.ndarray, grad: np.ndarray, counters: _Counters) -> None:
-        """Ask the agents for support values; raise if they prove the coupling infeasible.
+        """Raise if the agents' support values prove the coupling infeasible.
 
-        With ``h_i(y) = min {y' M_i x : x in C_i}``, a direction ``y`` with
-        ``sum_i h_i(y) > y'n`` shows that no ``x`` meets ``sum_i M_i x_i = n``.
-        The stalled dual ascent points along such a ``y``: the gradient and the
-        multipliers themselves are tried.
+        The stalled dual ascent points along a Farkas direction
+        (:mod:`coordinator.infeasibility`): the gradient and the multipliers
+        themselves are tried.
         """
-        rows = self.model.rows
-        for y in (grad, lam):
-            norm = float(np.max(np.abs(y), initial=0.0))
-            if norm == 0.0:
-                continue
-            y = y / norm
-            values = self.transport.call("support", {name: (y[rows[name]],) for name in self.names})
-            counters.rounds += 1
-            counters.effective += 1.0
-            counters.agent_solves += len(self.names)
-            total = float(sum(values.values()))
-            target = float(y @ self.n)
-            scale = 1.0 + abs(target) + float(sum(abs(v) for v in values.values()))
-            if np.isfinite(total) and total > target + 1e-9 * scale:
-                self._farkas_direction = y
-                raise _InfeasibleError(
-                    "the coupling constraints cannot be met: for the direction y in "
-                    f"info['farkas_direction'], sum_i min y'M_i x_i = {total:.6g} > "
-                    f"y'n = {target:.6g}")
+        certificate, rounds = farkas_certificate(self.transport, self.n, (grad, lam))
+        counters.rounds += rounds
+        counters.effective += float(rounds)
+        counters.agent_solves += rounds * len(self.names)
+        if certificate is not None:
+            self._farkas_direction = certificate.direction
+            raise _InfeasibleError(certificate.message())
 
     def _primal(self, lam: np.ndarray) -> dict[str, PrimalReport]:
         rows = self.model.rows

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.optimize import linprog
 
 from coordinator.baselines.admm import AdmmSettings, solve_admm
 from coordinator.baselines.lbfgs import LbfgsSettings, solve_lbfgs
@@ -65,6 +66,45 @@ def test_infeasible_reported_by_every_method():
     for solver in (solve_parametric, solve_lbfgs, solve_admm):
         with InProcessTransport(problem) as transport:
             assert solver(transport, problem.n).status == "infeasible"
+
+
+def _support_value(sub, y: np.ndarray) -> float:
+    """min y'M x over the subproblem's constraints, by HiGHS (independent of the agents)."""
+    res = linprog(np.asarray(sub.M.T @ y).ravel(),
+                  A_ub=_dense(sub.A) if sub.n_ineq else None, b_ub=sub.b if sub.n_ineq else None,
+                  A_eq=_dense(sub.Aeq) if sub.n_eq else None, b_eq=sub.beq if sub.n_eq else None,
+                  bounds=list(zip(sub.lb, sub.ub, strict=True)), method="highs")
+    assert res.status == 0, res.message
+    return float(res.fun)
+
+
+def _dense(matrix) -> np.ndarray:
+    return matrix.toarray() if hasattr(matrix, "toarray") else np.asarray(matrix)
+
+
+@pytest.mark.parametrize("seed", [1, 3, 4])
+def test_infeasible_coupling_is_certified_by_the_baselines(seed):
+    # The baselines ended these with an agent's failure at multipliers near 1e11
+    # ("no optimal active set found") or at their round limit.
+    problem = random_problem(3, 6, 4, seed=seed, kind="infeasible_coupling")
+    for solver in (solve_lbfgs, solve_admm):
+        with InProcessTransport(problem) as transport:
+            result = solver(transport, problem.n)
+        assert result.status == "infeasible", (solver.__name__, result.message)
+        y = result.info["farkas_direction"]
+        # Every locally feasible x has y' sum_i M_i x_i >= sum_i h_i(y) > y'n.
+        support = sum(_support_value(sub, y) for sub in problem.subproblems)
+        assert support > float(y @ problem.n) + 1e-6, solver.__name__
+
+
+def test_a_baseline_cut_short_on_a_feasible_problem_is_not_called_infeasible():
+    problem = random_problem(3, 6, 4, seed=1)
+    runs = ((solve_lbfgs, LbfgsSettings(max_iterations=3)),
+            (solve_admm, AdmmSettings(max_iterations=3)))
+    for solver, settings in runs:
+        with InProcessTransport(problem) as transport:
+            result = solver(transport, problem.n, settings)
+        assert result.status == "max_iterations", (solver.__name__, result.message)
 
 
 @pytest.mark.parametrize(("kind", "seed"), [("psd", 3), ("zero_hessian", 1), ("zero_hessian", 4)])

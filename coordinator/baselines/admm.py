@@ -21,6 +21,7 @@ import numpy as np
 
 from agents.qp.errors import AgentError
 from coordinator.baselines.proximal import recentre, unsettled_message
+from coordinator.infeasibility import certify_stalled_ascent
 from coordinator.result import SolveResult
 from coordinator.transport import AgentTransport
 
@@ -91,6 +92,8 @@ def solve_admm(
     coupling = np.inf
     rounds = prox_rounds = 0
     unsettled = converged = False
+    total = np.zeros(n.shape[0])
+    failure: AgentError | None = None
     try:
         for rounds in range(1, s.max_iterations + 1):
             points = transport.call("augmented", {nm: (z[nm] - u[nm], rho) for nm in names})
@@ -136,14 +139,27 @@ def solve_admm(
         else:
             rounds = s.max_iterations
     except AgentError as err:
-        status = "infeasible" if err.kind == "infeasible" else "error"
-        return SolveResult(
-            method="admm", status=status, message=str(err), iterations=rounds,
-            effective_iterations=float(rounds), solve_time_s=time.perf_counter() - start,
-        )
+        failure = err
     lam = np.zeros(n.shape[0])
     for nm in names:
         lam[rows[nm]] = rho * u[nm]
+    if failure is not None or not converged:
+        # An infeasible coupling makes u grow without bound along a Farkas direction.
+        certificate, spent = (None, 0) if failure is not None and failure.kind != "solver" \
+            else certify_stalled_ascent(transport, n, (total, lam))
+        rounds += spent
+        if certificate is not None:
+            return SolveResult(
+                method="admm", status="infeasible", message=certificate.message(), lam=lam,
+                iterations=rounds, effective_iterations=float(rounds),
+                solve_time_s=time.perf_counter() - start,
+                info={"rho": rho, "farkas_direction": certificate.direction})
+    if failure is not None:
+        return SolveResult(
+            method="admm", status="infeasible" if failure.kind == "infeasible" else "error",
+            message=str(failure), iterations=rounds, effective_iterations=float(rounds),
+            solve_time_s=time.perf_counter() - start,
+        )
     message = ""
     if unsettled:
         message = unsettled_message(prox_rounds)

@@ -21,6 +21,7 @@ import scipy.optimize as so
 from agents.qp.errors import AgentError
 from agents.qp.piece import DualPoint
 from coordinator.baselines.proximal import recentre, unsettled_message
+from coordinator.infeasibility import certify_stalled_ascent
 from coordinator.result import SolveResult
 from coordinator.transport import AgentTransport
 
@@ -105,6 +106,7 @@ def solve_lbfgs(
             value += p.value
             grad[rows[name]] += p.gradient
         residual = float(np.max(np.abs(grad), initial=0.0))
+        state["last"] = (lam.copy(), grad)
         if residual < state["residual"] or primal_stop is not None:
             state.update(points=points, lam=lam.copy(), residual=residual)
         xs = [points[name].x for name in names]
@@ -131,12 +133,17 @@ def solve_lbfgs(
             state.update(converged=False, residual=np.inf)
     except AgentError as err:
         status = "infeasible" if err.kind == "infeasible" else "error"
-        return SolveResult(
+        certified = _certified(transport, n, state, start) if err.kind == "solver" else None
+        return certified or SolveResult(
             method="lbfgs", status=status, message=str(err), iterations=state["rounds"],
             effective_iterations=float(state["rounds"]), solve_time_s=time.perf_counter() - start,
         )
     points = state["points"]
     converged = state.get("converged", False)
+    if not converged:
+        certified = _certified(transport, n, state, start)
+        if certified is not None:
+            return certified
     xs = [points[name].x for name in names] if points else []
     objective = None
     if points:
@@ -156,6 +163,23 @@ def solve_lbfgs(
         coupling_residual=state["residual"],
         message="" if converged else (message or "iteration limit reached"),
     )
+
+
+def _certified(transport: AgentTransport, n: np.ndarray, state: dict,
+               start: float) -> SolveResult | None:
+    """The infeasible result when the last multipliers or gradient are a Farkas direction."""
+    if "last" not in state:
+        return None
+    lam, grad = state["last"]
+    certificate, rounds = certify_stalled_ascent(transport, n, (grad, lam))
+    state["rounds"] += rounds
+    if certificate is None:
+        return None
+    return SolveResult(
+        method="lbfgs", status="infeasible", message=certificate.message(), lam=lam,
+        iterations=state["rounds"], effective_iterations=float(state["rounds"]),
+        solve_time_s=time.perf_counter() - start,
+        info={"farkas_direction": certificate.direction})
 
 
 def _run_lbfgs(negative_dual: Callable[[np.ndarray], tuple[float, np.ndarray]],
