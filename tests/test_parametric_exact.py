@@ -9,6 +9,8 @@ import pytest
 from hypothesis import example, given
 from hypothesis import strategies as st
 
+from agents.qp.local_agent import LocalAgent
+from agents.qp.local_qp import SingularActiveSetError
 from coordinator.baselines.centralized import solve_centralized
 from coordinator.parametric import ParametricSettings, solve_parametric
 from coordinator.transport import InProcessTransport
@@ -250,11 +252,27 @@ def test_hessians_far_below_the_rows_are_no_infeasibility(kind, subsystems, size
     assert abs(result.objective - reference.objective) <= 1e-8 * (1 + abs(reference.objective))
 
 
-def test_an_exception_inside_an_agent_is_an_error_status_not_a_traceback():
-    # H times 1e6: a dependent active set raised SingularActiveSetError out of the solve.
-    problem = _hessians_scaled(random_problem(8, 4, 5, seed=911419, kind="weakly_active"), 1e6)
+@pytest.mark.parametrize(("kind", "subsystems", "size", "coupling", "seed"),
+                         [("weakly_active", 8, 4, 5, 911419), ("weakly_active", 6, 12, 3, 700000),
+                          ("generic", 4, 2, 6, 700003), ("redundant", 7, 12, 7, 700009),
+                          ("equality", 4, 10, 2, 700012)])
+def test_hessians_far_above_the_rows_are_no_dependent_active_set(kind, subsystems, size,
+                                                                  coupling, seed):
+    # H times 1e6: the pivots of the rows are of the order |G|^2/|H| = 1e-6; judged against
+    # the largest entry of the whole KKT matrix (1e6) they were called vanishing, and the
+    # agents' refactorizations failed (156 of 300 such instances ended in an internal error).
+    problem = _hessians_scaled(random_problem(subsystems, size, coupling, seed=seed, kind=kind),
+                               1e6)
+    reference = solve_centralized(problem, "clarabel", tol=1e-10)
     result = _solve(problem)
-    if result.status == "optimal":
-        assert_matches(result, oracle(problem), compare_x=False)
-    else:
-        assert result.status == "error" and "internal" in result.message, result.message
+    assert reference.status == "optimal" and result.status == "optimal", result.message
+    assert abs(result.objective - reference.objective) <= 1e-8 * (1 + abs(reference.objective))
+
+
+def test_an_exception_inside_an_agent_is_an_error_status_not_a_traceback(monkeypatch):
+    def broken_piece(self, *args, **kwargs):
+        raise SingularActiveSetError("dependent active rows (vanishing pivot)")
+
+    monkeypatch.setattr(LocalAgent, "piece", broken_piece)
+    result = _solve(random_problem(3, 4, 2, seed=0))
+    assert result.status == "error" and "internal" in result.message, result.message

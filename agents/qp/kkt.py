@@ -106,13 +106,18 @@ class ReducedKKT:
         rows = np.concatenate([pos[hr[keep]], gi, gj])
         cols = np.concatenate([pos[hc[keep]], gj, gi])
         vals = np.concatenate([hv[keep], gval, gval])
-        scale = max(float(np.max(np.abs(vals))), 1e-300) if vals.size else 1.0
+        # Each pivot is judged against its own column: the rows' pivots are of the order
+        # |G|^2 / |H|, so one scale for the whole matrix calls a well-posed set with a
+        # Hessian of 1e6 beside rows of 1 dependent.
+        colmax = np.zeros(size)
+        np.maximum.at(colmax, cols, np.abs(vals))
+        colmax = np.maximum(colmax, 1e-300)
         self._dense_lu: tuple[np.ndarray, np.ndarray] | None = None
         if size <= _DENSE_SIZE:
             K = np.zeros((size, size))
             K[rows, cols] = vals
             lu, piv, info = lapack.dgetrf(K)
-            if info != 0 or not np.all(np.abs(np.diag(lu)) > _SINGULAR_PIVOT * scale):
+            if info != 0 or not np.all(np.abs(np.diag(lu)) > _SINGULAR_PIVOT * colmax):
                 raise SingularActiveSetError("dependent active rows (vanishing pivot)")
             self._dense_lu = (lu, piv)
             return
@@ -128,7 +133,7 @@ class ReducedKKT:
         if info < 0:
             raise RuntimeError(f"dgbtrf: illegal argument {-info}")
         pivots = np.abs(lub[2 * band])
-        if info > 0 or not np.all(pivots > _SINGULAR_PIVOT * scale):
+        if info > 0 or not np.all(pivots > _SINGULAR_PIVOT * colmax[perm]):
             raise SingularActiveSetError("dependent active rows (vanishing pivot)")
         self._band = band
         self._lub = lub
