@@ -119,3 +119,57 @@ def certify_stalled_ascent(transport: AgentTransport, n: np.ndarray,
         if certificate is not None:
             return certificate, spent
     return None, spent
+
+
+class DivergenceWatch:
+    """When the multipliers of a dual ascent grow past a bound: time for a certificate.
+
+    Large multipliers alone prove nothing (a cost of 1e12 per unit of a coupled flow
+    gives multipliers of that size), so each certificate request that does not prove
+    infeasibility raises the bound a thousandfold.
+
+    Parameters
+    ----------
+    bound : float
+        First ``max|lambda|`` that calls for a certificate.
+    """
+
+    GROWTH = 1e3
+
+    def __init__(self, bound: float = 1e12) -> None:
+        self.bound = bound
+
+    def due(self, lam: np.ndarray) -> bool:
+        """Whether ``lam`` passed the bound (which then grows)."""
+        if not float(np.max(np.abs(lam), initial=0.0)) > self.bound:
+            return False
+        self.bound *= self.GROWTH
+        return True
+
+
+class StallWatch:
+    """When a coupling residual stopped falling: time for a certificate.
+
+    On an infeasible coupling ADMM's residual tends to the smallest infeasibility,
+    not to zero, while its multipliers grow only linearly; every ``every`` rounds in
+    which the residual fell by less than 1 % the ascent is asked to certify.
+
+    Parameters
+    ----------
+    every : int
+        Rounds between two checks.
+    """
+
+    def __init__(self, every: int = 50) -> None:
+        self.every = every
+        self._rounds = 0
+        self._last = np.inf
+
+    def due(self, residual: float) -> bool:
+        """Whether this round's ``residual`` calls for a certificate."""
+        self._rounds += 1
+        if self._rounds % self.every:
+            return False
+        stalled = residual > 0.99 * self._last
+        self._last = residual
+        return stalled

@@ -30,7 +30,7 @@ import scipy.sparse as sp
 from agents.qp.errors import AgentError
 from agents.qp.piece import DualPiece, DualTrace, PrimalReport
 from coordinator.dual_model import DualModel, flat_rows, newton_direction
-from coordinator.infeasibility import farkas_certificate
+from coordinator.infeasibility import DivergenceWatch, farkas_certificate
 from coordinator.result import SolveResult
 from coordinator.transport import AgentTransport
 
@@ -38,8 +38,6 @@ from coordinator.transport import AgentTransport
 _NEWTON_STEP_TOL = 1e-6
 # Part of a proximal step below which an agent's move counts as rounding (unbounded rays).
 _RAY_NOISE = 1e-6
-# Factor by which the multiplier size that triggers a certificate request grows after one.
-_DIVERGENCE_GROWTH = 1e3
 
 
 @dataclass(frozen=True)
@@ -236,7 +234,7 @@ class ParametricCoordinator:
         self._shrink = 1.0
         self._farkas_direction: np.ndarray | None = None
         self._certified_size: float | None = None
-        self._divergence_bound = self.settings.divergence_bound
+        self._divergence = DivergenceWatch(self.settings.divergence_bound)
 
     # -- rounds ------------------------------------------------------------------------------
 
@@ -366,12 +364,10 @@ class ParametricCoordinator:
             self._radius = (s.radius_growth if full else 1.0) * max(self._last_step, 1e-300) \
                 if t > 0 else 0.5 * t_end * d_norm
             counters.coordinator_time_s += time.perf_counter() - t0
-            if np.max(np.abs(lam)) > self._divergence_bound:
-                # Large multipliers alone prove nothing (a cost of 1e12 per unit of a
-                # coupled flow gives multipliers of that size): the agents' support
-                # values decide, and the solve goes on if they do not prove infeasibility.
+            if self._divergence.due(lam):
+                # The agents' support values decide, and the solve goes on if they do not
+                # prove infeasibility (coordinator.infeasibility.DivergenceWatch).
                 self._certify_infeasible(lam, d, counters)
-                self._divergence_bound *= _DIVERGENCE_GROWTH
 
     def _extend(self, d: np.ndarray, t_end: float, traces: dict[str, DualTrace],
                 t_limit: float, budget: int, counters: _Counters

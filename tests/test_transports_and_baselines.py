@@ -82,15 +82,18 @@ def _dense(matrix) -> np.ndarray:
     return matrix.toarray() if hasattr(matrix, "toarray") else np.asarray(matrix)
 
 
-@pytest.mark.parametrize("seed", [1, 3, 4])
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_infeasible_coupling_is_certified_by_the_baselines(seed):
     # The baselines ended these with an agent's failure at multipliers near 1e11
-    # ("no optimal active set found") or at their round limit.
+    # ("no optimal active set found") or at their round limit of 5000 (L-BFGS on seed 0,
+    # ADMM on seed 2): the multipliers' growth (L-BFGS) or the residual's stall (ADMM)
+    # now asks for the certificate on the way.
     problem = random_problem(3, 6, 4, seed=seed, kind="infeasible_coupling")
     for solver in (solve_lbfgs, solve_admm):
         with InProcessTransport(problem) as transport:
             result = solver(transport, problem.n)
         assert result.status == "infeasible", (solver.__name__, result.message)
+        assert result.iterations <= 200, (solver.__name__, result.iterations)
         y = result.info["farkas_direction"]
         # Every locally feasible x has y' sum_i M_i x_i >= sum_i h_i(y) > y'n.
         support = sum(_support_value(sub, y) for sub in problem.subproblems)

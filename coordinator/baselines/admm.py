@@ -21,7 +21,7 @@ import numpy as np
 
 from agents.qp.errors import AgentError
 from coordinator.baselines.proximal import recentre, unsettled_message
-from coordinator.infeasibility import certify_stalled_ascent
+from coordinator.infeasibility import StallWatch, certify_stalled_ascent
 from coordinator.result import SolveResult
 from coordinator.transport import AgentTransport
 
@@ -94,6 +94,9 @@ def solve_admm(
     unsettled = converged = False
     total = np.zeros(n.shape[0])
     failure: AgentError | None = None
+    stall = StallWatch()
+    certificate = None
+    support_rounds = 0
     try:
         for rounds in range(1, s.max_iterations + 1):
             points = transport.call("augmented", {nm: (z[nm] - u[nm], rho) for nm in names})
@@ -118,6 +121,12 @@ def solve_admm(
                 r = points[nm].gradient - z_new
                 primal_res = max(primal_res, float(np.max(np.abs(r), initial=0.0)))
                 u[nm] = u[nm] + r
+            if coupling > tol_abs and stall.due(coupling):
+                lam = _multipliers(u, rho, rows, n.shape[0])
+                certificate, spent = certify_stalled_ascent(transport, n, (total, lam))
+                support_rounds += spent
+                if certificate is not None:
+                    break
             if coupling <= tol_abs and primal_res <= tol_abs and dual_res <= tol_abs:
                 if recentre(transport, xs.values(), s.tol):
                     converged = True
@@ -140,20 +149,19 @@ def solve_admm(
             rounds = s.max_iterations
     except AgentError as err:
         failure = err
-    lam = np.zeros(n.shape[0])
-    for nm in names:
-        lam[rows[nm]] = rho * u[nm]
-    if failure is not None or not converged:
+    rounds += support_rounds
+    lam = _multipliers(u, rho, rows, n.shape[0])
+    if certificate is None and (failure is not None or not converged):
         # An infeasible coupling makes u grow without bound along a Farkas direction.
         certificate, spent = (None, 0) if failure is not None and failure.kind != "solver" \
             else certify_stalled_ascent(transport, n, (total, lam))
         rounds += spent
-        if certificate is not None:
-            return SolveResult(
-                method="admm", status="infeasible", message=certificate.message(), lam=lam,
-                iterations=rounds, effective_iterations=float(rounds),
-                solve_time_s=time.perf_counter() - start,
-                info={"rho": rho, "farkas_direction": certificate.direction})
+    if certificate is not None:
+        return SolveResult(
+            method="admm", status="infeasible", message=certificate.message(), lam=lam,
+            iterations=rounds, effective_iterations=float(rounds),
+            solve_time_s=time.perf_counter() - start,
+            info={"rho": rho, "farkas_direction": certificate.direction})
     if failure is not None:
         return SolveResult(
             method="admm", status="infeasible" if failure.kind == "infeasible" else "error",
@@ -178,3 +186,12 @@ def solve_admm(
         message=message,
         info={"rho": rho},
     )
+
+
+def _multipliers(u: dict[str, np.ndarray], rho: float, rows: dict[str, np.ndarray],
+                 k: int) -> np.ndarray:
+    """The coupling multipliers ``rho u`` in the coupling rows' order."""
+    lam = np.zeros(k)
+    for name, rows_i in rows.items():
+        lam[rows_i] = rho * u[name]
+    return lam

@@ -21,7 +21,7 @@ import scipy.optimize as so
 from agents.qp.errors import AgentError
 from agents.qp.piece import DualPoint
 from coordinator.baselines.proximal import recentre, unsettled_message
-from coordinator.infeasibility import certify_stalled_ascent
+from coordinator.infeasibility import DivergenceWatch, certify_stalled_ascent
 from coordinator.result import SolveResult
 from coordinator.transport import AgentTransport
 
@@ -92,6 +92,7 @@ def solve_lbfgs(
     tol_abs = s.tol * (1.0 + float(np.max(np.abs(n), initial=0.0)))
     state: dict = {"rounds": 0, "points": None, "lam": np.zeros_like(n), "residual": np.inf}
     start = time.perf_counter()
+    divergence = DivergenceWatch()
 
     def negative_dual(lam: np.ndarray) -> tuple[float, np.ndarray]:
         if state["rounds"] >= s.max_iterations:
@@ -107,6 +108,11 @@ def solve_lbfgs(
             grad[rows[name]] += p.gradient
         residual = float(np.max(np.abs(grad), initial=0.0))
         state["last"] = (lam.copy(), grad)
+        if divergence.due(lam):
+            certified = _certified(transport, n, state, start)
+            if certified is not None:
+                state["certified"] = certified
+                raise _StopError
         if residual < state["residual"] or primal_stop is not None:
             state.update(points=points, lam=lam.copy(), residual=residual)
         xs = [points[name].x for name in names]
@@ -138,6 +144,8 @@ def solve_lbfgs(
             method="lbfgs", status=status, message=str(err), iterations=state["rounds"],
             effective_iterations=float(state["rounds"]), solve_time_s=time.perf_counter() - start,
         )
+    if "certified" in state:
+        return state["certified"]
     points = state["points"]
     converged = state.get("converged", False)
     if not converged:
