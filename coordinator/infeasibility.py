@@ -148,28 +148,34 @@ class DivergenceWatch:
 
 
 class StallWatch:
-    """When a coupling residual stopped falling: time for a certificate.
+    """When a coupling residual stalls while the multipliers grow: time for a certificate.
 
     On an infeasible coupling ADMM's residual tends to the smallest infeasibility,
-    not to zero, while its multipliers grow only linearly; every ``every`` rounds in
-    which the residual fell by less than 1 % the ascent is asked to certify.
+    not to zero, while its multipliers grow linearly; on a feasible one that
+    converges slowly the multipliers settle. The checks come at rounds ``first``,
+    ``2 first``, ``4 first``, ... (a certificate round costs an LP per agent), and one
+    is due when since the last check the residual fell by less than 1 % and the
+    multipliers grew by half.
 
     Parameters
     ----------
-    every : int
-        Rounds between two checks.
+    first : int
+        Round of the first check.
     """
 
-    def __init__(self, every: int = 50) -> None:
-        self.every = every
+    def __init__(self, first: int = 50) -> None:
+        self._next = first
         self._rounds = 0
-        self._last = np.inf
+        self._residual = np.inf
+        self._size = np.inf
 
-    def due(self, residual: float) -> bool:
-        """Whether this round's ``residual`` calls for a certificate."""
+    def due(self, residual: float, lam: np.ndarray) -> bool:
+        """Whether this round's ``residual`` and multipliers call for a certificate."""
         self._rounds += 1
-        if self._rounds % self.every:
+        if self._rounds < self._next:
             return False
-        stalled = residual > 0.99 * self._last
-        self._last = residual
-        return stalled
+        self._next *= 2
+        size = float(np.max(np.abs(lam), initial=0.0))
+        due = residual > 0.99 * self._residual and size > 1.5 * self._size
+        self._residual, self._size = residual, size
+        return due

@@ -121,8 +121,8 @@ def solve_admm(
                 r = points[nm].gradient - z_new
                 primal_res = max(primal_res, float(np.max(np.abs(r), initial=0.0)))
                 u[nm] = u[nm] + r
-            if coupling > tol_abs and stall.due(coupling):
-                lam = _multipliers(u, rho, rows, n.shape[0])
+            lam = _multipliers(u, rho, rows, n.shape[0])
+            if coupling > tol_abs and stall.due(coupling, lam):
                 certificate, spent = certify_stalled_ascent(transport, n, (total, lam))
                 support_rounds += spent
                 if certificate is not None:
