@@ -15,7 +15,7 @@ from coordinator.baselines.centralized import solve_centralized
 from coordinator.parametric import ParametricSettings, solve_parametric
 from coordinator.transport import InProcessTransport
 from plants.random_qp import FEASIBLE_KINDS, random_problem
-from protocol.problem import CoupledProblem, make_subproblem
+from protocol.problem import CoupledProblem, as_dense, make_subproblem
 from tests.engine_oracle import UNIQUE_X_KINDS, assert_matches, max_local_violation, oracle
 
 pytestmark = pytest.mark.timeout(600)
@@ -276,3 +276,32 @@ def test_an_exception_inside_an_agent_is_an_error_status_not_a_traceback(monkeyp
     monkeypatch.setattr(LocalAgent, "piece", broken_piece)
     result = _solve(random_problem(3, 4, 2, seed=0))
     assert result.status == "error" and "internal" in result.message, result.message
+
+
+def _rows_scaled(problem, factor):
+    return CoupledProblem([dataclasses.replace(s, A=as_dense(s.A) * factor, b=s.b * factor,
+                                               Aeq=as_dense(s.Aeq) * factor,
+                                               beq=s.beq * factor)
+                           for s in problem.subproblems], problem.n)
+
+
+def _cost_scaled(problem, factor):
+    return CoupledProblem([dataclasses.replace(s, H=as_dense(s.H) * factor, f=s.f * factor)
+                           for s in problem.subproblems], problem.n)
+
+
+@pytest.mark.parametrize("build", [
+    lambda: _cost_scaled(random_problem(3, 6, 6, seed=80206, kind="licq"), 1e-3),
+    lambda: _rows_scaled(random_problem(8, 12, 6, seed=70835, kind="mixed"), 1e3),
+    lambda: _rows_scaled(random_problem(5, 16, 6, seed=75519, kind="licq"), 1e3),
+], ids=["cost-1e-3", "rows-1e3-mixed", "rows-1e3-licq"])
+def test_duplicate_rows_large_beside_the_hessian_do_not_cycle(build):
+    # The licq family repeats a local row exactly. With rows 1e3 times the Hessian's scale
+    # the inactive twin's rate (its active twin's rounding, 6.7e-13) passed the ratio test
+    # as a rate: the twins traded places at the same t until "no progress after 37
+    # degenerate steps" ended the solve with an error.
+    problem = build()
+    reference = solve_centralized(problem, "clarabel", tol=1e-10)
+    result = _solve(problem)
+    assert reference.status == "optimal" and result.status == "optimal", result.message
+    assert abs(result.objective - reference.objective) <= 1e-8 * (1 + abs(reference.objective))

@@ -240,8 +240,13 @@ def follow(
             if record:
                 segments[-1].t1 = t
             return ActiveSetState(kkt, x, mu), segments, t, changes
+        # After a degenerate step the rates' rounding is measured on the active rows,
+        # which the active set holds at their bounds' rates: an exact duplicate of an
+        # active row has its twin's rate, above |c| max|dx| 1e-12 when the rows are large
+        # beside the Hessian, and it traded places with its twin until the stall limit.
+        size = dx_max if not stalls else max(dx_max, _active_rate_rounding(rays, kkt, Cdx))
         step, row, joins, upper = rays.ratio_test(kkt, in_active, Cx, Cdx, mu, dmu, t,
-                                                  t_end - t, dx_max)
+                                                  t_end - t, size)
         if row < 0:
             x = x + (t_end - t) * dx
             mu = mu + (t_end - t) * dmu
@@ -291,6 +296,17 @@ def follow(
             direction = (dx, dmu, Cdx, Mdx + alpha * proj.Mp)
         if not finite:
             raise HomotopyError("non-finite point after an active-set change")
+
+
+def _active_rate_rounding(rays: _RayData, kkt: ActiveSetFactor, Cdx: np.ndarray) -> float:
+    """The ``dx`` size whose rounding (:data:`_RATE_ROUNDING` times ``|c|``) covers, ten
+    times over, the active rows' deviation from their bounds' rates."""
+    active = kkt.active
+    if active.size == 0:
+        return 0.0
+    target = np.where(kkt.upper, rays.dbu[active], rays.dbl[active])
+    off = np.abs(Cdx[active] - target) / np.maximum(rays.qp.row_l1[active], 1e-300)
+    return 10.0 * float(np.max(off)) / _RATE_ROUNDING
 
 
 #: Active-set changes between two fresh KKT solves of the path's point (in between the
