@@ -22,6 +22,10 @@ SYM_REL_TOL = 1e-9
 SYM_ABS_TOL = 1e-12
 #: ``H`` is indefinite when ``min eig(H) < -PSD_TOL * max(1, max |H|)``.
 PSD_TOL = 1e-9
+#: Largest magnitude of a finite entry. Beyond it the solvers' products overflow or lose
+#: every digit of the other entries (an update with ``f = 1e308`` left an agent's
+#: interior-point solver unable to converge on any later vectors).
+MAX_MAGNITUDE = 1e20
 
 
 class ProblemError(ValueError):
@@ -84,7 +88,8 @@ def validate_problem(problem: CoupledProblem) -> None:
     at least one variable, the shapes of ``H`` (n x n), ``f`` (n), ``A``/``b`` (m x n, m),
     ``Aeq``/``beq`` (p x n, p), ``lb``/``ub`` (n) and ``M`` (k x n with
     ``k = len(problem.n)``); no NaN or Inf anywhere except ``lb = -inf`` and
-    ``ub = +inf``; ``lb <= ub``; ``H`` symmetric (``max |H - H'| <= 1e-9 max |H|
+    ``ub = +inf``; no finite entry beyond 1e20 in magnitude (:data:`MAX_MAGNITUDE`);
+    ``lb <= ub``; ``H`` symmetric (``max |H - H'| <= 1e-9 max |H|
     + 1e-12``) and positive semidefinite (``min eig(H) >= -1e-9 max(1, max |H|)``:
     decided by a banded Cholesky factorization of ``H + 1e-9 max(1, max|H|) I``
     (:func:`protocol.linalg.is_positive_definite`); only when that fails is the
@@ -115,6 +120,7 @@ def validate_problem(problem: CoupledProblem) -> None:
     n_rhs = _vector(problem.n, "n", None)
     if not np.all(np.isfinite(n_rhs)):
         raise ProblemError(f"contains NaN or Inf at index {_first_bad(n_rhs)}", "n")
+    _check_magnitude(n_rhs, "n", None)
     k = n_rhs.shape[0]
     for sub in subs:
         _validate_subproblem(sub, k)
@@ -143,6 +149,8 @@ def _validate_subproblem(sub: Subproblem, k: int) -> None:
     for field_name, vec in (("f", f), ("b", b), ("beq", beq)):
         if not np.all(np.isfinite(vec)):
             raise ProblemError(f"contains NaN or Inf at index {_first_bad(vec)}", field_name, name)
+    for field_name, vec in (("f", f), ("b", b), ("beq", beq), ("lb", lb), ("ub", ub)):
+        _check_magnitude(vec, field_name, name)
     bad_lb = np.isnan(lb) | (lb == np.inf)
     if np.any(bad_lb):
         i = int(np.flatnonzero(bad_lb)[0])
@@ -206,12 +214,34 @@ def _check_finite_matrix(value: Matrix, field_name: str, sub: str) -> None:
             j = int(np.flatnonzero(bad)[0])
             where = (int(coo.row[j]), int(coo.col[j]))
             raise ProblemError(f"contains NaN or Inf at {where}", field_name, sub)
+        big = np.abs(coo.data) > MAX_MAGNITUDE
+        if np.any(big):
+            j = int(np.flatnonzero(big)[0])
+            where = (int(coo.row[j]), int(coo.col[j]))
+            raise ProblemError(_too_large(float(coo.data[j]), str(where)), field_name, sub)
         return
     dense = np.asarray(value, dtype=float)
     bad = ~np.isfinite(dense)
     if np.any(bad):
         where = tuple(int(i) for i in np.argwhere(bad)[0])
         raise ProblemError(f"contains NaN or Inf at {where}", field_name, sub)
+    big = np.abs(dense) > MAX_MAGNITUDE
+    if np.any(big):
+        where = tuple(int(i) for i in np.argwhere(big)[0])
+        raise ProblemError(_too_large(float(dense[where]), str(where)), field_name, sub)
+
+
+def _check_magnitude(values: np.ndarray, field_name: str, sub: str | None) -> None:
+    """Refuse finite entries beyond :data:`MAX_MAGNITUDE` (infinite bounds pass)."""
+    big = np.isfinite(values) & (np.abs(values) > MAX_MAGNITUDE)
+    if np.any(big):
+        j = int(np.flatnonzero(big)[0])
+        raise ProblemError(_too_large(float(values[j]), f"index {j}"), field_name, sub)
+
+
+def _too_large(value: float, where: str) -> str:
+    return (f"entry {value:.3g} at {where} is beyond {MAX_MAGNITUDE:.0e} in magnitude: no "
+            "solver computes with it (write inf for a missing bound, or rescale the units)")
 
 
 def _check_convex(H: Matrix, sub: str) -> None:
