@@ -164,6 +164,32 @@ def test_update_keeps_ids_consistent():
         net.close()
 
 
+def test_a_failed_update_leaves_every_agent_as_it_was():
+    # An update of s0 and s1 whose second part is bad: s0 was updated in place before s1
+    # failed, the request failed, and the agent answered for s0's new vectors under the
+    # old problem (and kept doing so when that problem was assigned again).
+    from agents.qp.local_agent import LocalAgent
+    from protocol.messages import VectorUpdate
+
+    problem = random_problem(2, 5, 3, seed=8)
+    net = InProcessBus()
+    server = AgentServer(net.session(), "d", ids=["a0"], heartbeat_period_s=None)
+    bus = net.session()
+    try:
+        transport = assign_problem(bus, "d", problem, ["a0"])
+        bad = [VectorUpdate(name="s0", f=problem.subproblems[0].f * 2),
+               VectorUpdate(name="s1", f=np.ones(problem.subproblems[1].n_vars + 1))]
+        _new, stragglers = update_problem(transport, bad)
+        assert "a0" in stragglers
+        held = server.slots["a0"].held["s0"]
+        lam = np.linspace(-1.0, 1.0, transport.rows["s0"].size)
+        fresh = LocalAgent(problem.subproblems[0])
+        assert held.agent.point(lam).value == pytest.approx(fresh.point(lam).value, rel=1e-12)
+    finally:
+        server.close()
+        net.close()
+
+
 # ----------------------------------------------------------------- Zenoh, agents as processes
 
 

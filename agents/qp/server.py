@@ -57,6 +57,7 @@ from protocol.messages import (
     TraceReply,
     UpdateRequest,
     ValueReply,
+    VectorUpdate,
     decode_message,
     encode_message,
 )
@@ -364,14 +365,29 @@ class AgentServer:
         if slot.problem_id != msg.problem_id:
             raise AgentError(slot.agent_id, "not_assigned",
                              f"holds problem {slot.problem_id!r}, update is for {msg.problem_id!r}")
-        changed: dict[str, _Held] = {}
+        # Every update is checked before any agent changes, so that a bad one leaves
+        # all of them as they were.
+        updated: list[tuple[VectorUpdate, Subproblem]] = []
         for upd in msg.updates:
             held = slot.held.get(upd.name)
             if held is None:
                 raise AgentError(slot.agent_id, "not_assigned",
                                  f"does not hold subproblem {upd.name!r}")
-            sub = apply_update(held.sub, upd)
-            changed[upd.name] = self._rebuilt(held, sub, slot.settings, upd.shift)
+            updated.append((upd, apply_update(held.sub, upd)))
+        changed: dict[str, _Held] = {}
+        for upd, sub in updated:
+            try:
+                changed[upd.name] = self._rebuilt(slot.held[upd.name], sub, slot.settings,
+                                                  upd.shift)
+            except Exception:
+                # The request fails as a whole, but the agents updated so far (and this
+                # one, perhaps half) changed in place, and a later assignment of their
+                # old content would keep them: fresh agents of the old content instead.
+                for name in [*changed, upd.name]:
+                    old = slot.held[name]
+                    slot.held[name] = _hold(old.sub, slot.settings, old.digest)
+                raise
+        for upd, _sub in updated:
             if upd.shift is not None and upd.name in slot.plans:
                 slot.plans[upd.name] = LocalPlan(slot.plans[upd.name].problem_id,
                                                  slot.plans[upd.name].x,
