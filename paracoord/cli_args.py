@@ -10,36 +10,21 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from runtime.arg_types import (  # noqa: F401  (re-exported: the CLI's argument types)
+    MAX_AGENTS,
+    MAX_SECONDS,
+    agent_count,
+    int_within,
+    key_name,
+    positive_float,
+    positive_seconds,
+)
+
 EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_USAGE = 2
 #: Exit code when the reader of stdout went away (a shell shows 128 + SIGPIPE for it).
 EXIT_BROKEN_PIPE = 141
-
-
-def int_within(text: str, low: int, high: float, what: str) -> int:
-    """``text`` as an integer in ``[low, high]``, else an argparse error ``expected WHAT``.
-
-    Parameters
-    ----------
-    text : str
-        The flag's value.
-    low, high : int, float
-        The bounds (``high`` may be ``math.inf``).
-    what : str
-        What the flag takes, for the message (``"a port number (1-65535)"``).
-
-    Returns
-    -------
-    int
-    """
-    try:
-        value = int(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected {what}, got {text}") from err
-    if not low <= value <= high:
-        raise argparse.ArgumentTypeError(f"expected {what}, got {text}")
-    return value
 
 
 def positive_int(text: str) -> int:
@@ -55,51 +40,6 @@ def nonnegative_int(text: str) -> int:
 def port_number(text: str) -> int:
     """argparse type: a TCP port, 1 to 65535."""
     return int_within(text, 1, 65535, "a port number (1-65535)")
-
-
-def _finite_float(text: str, what: str) -> float:
-    try:
-        value = float(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected {what}, got {text}") from err
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"expected {what}, got {text}")
-    return value
-
-
-def positive_float(text: str) -> float:
-    """argparse type: a finite number > 0 (a time, a speed, a tolerance)."""
-    value = _finite_float(text, "a positive number")
-    if value <= 0.0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
-    return value
-
-
-#: Longest deadline or time budget :func:`positive_seconds` accepts: one week. Longer is a
-#: typo, and far longer values overflow the OS timers (``OverflowError`` from ``select``,
-#: ``threading`` and ``subprocess`` deadlines) instead of being refused.
-MAX_SECONDS = 7 * 24 * 3600.0
-
-
-def positive_seconds(text: str) -> float:
-    """argparse type: a deadline or time budget, a number of seconds > 0 and at most
-    :data:`MAX_SECONDS` (one week).
-
-    Parameters
-    ----------
-    text : str
-        The flag's value, e.g. ``"20"`` or ``"0.5"``.
-
-    Returns
-    -------
-    float
-        The number of seconds.
-    """
-    what = f"a number of seconds > 0 and at most {MAX_SECONDS:g}"
-    value = _finite_float(text, what)
-    if not 0.0 < value <= MAX_SECONDS:
-        raise argparse.ArgumentTypeError(f"expected {what}, got {text}")
-    return value
 
 
 def int_list(text: str) -> list[int]:

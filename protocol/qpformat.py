@@ -58,6 +58,7 @@ import msgpack
 import numpy as np
 import scipy.sparse as sp
 
+from protocol.json_file import DuplicateKeyError, unique_keys
 from protocol.problem import CoupledProblem, Matrix, Subproblem, make_subproblem
 from protocol.validation import ProblemError, validate_problem
 
@@ -103,8 +104,8 @@ def loads_json(text: str | bytes) -> CoupledProblem:
     if not isinstance(text, str):
         raise ProblemError(f"expected JSON text, got {type(text).__name__}", "document")
     try:
-        doc = json.loads(text, object_pairs_hook=_unique_keys)
-    except _DuplicateKeyError as exc:
+        doc = json.loads(text, object_pairs_hook=unique_keys)
+    except DuplicateKeyError as exc:
         raise ProblemError(f"duplicate key {exc.key!r} in one object", "document") from exc
     except json.JSONDecodeError as exc:
         raise ProblemError(
@@ -112,6 +113,8 @@ def loads_json(text: str | bytes) -> CoupledProblem:
         ) from exc
     except RecursionError as exc:
         raise ProblemError("malformed JSON: nested too deeply", "document") from exc
+    except ValueError as exc:  # an integer beyond Python's 4300-digit limit
+        raise ProblemError(f"a value cannot be read ({exc})", "document") from exc
     return _from_document(doc, binary=False)
 
 
@@ -136,8 +139,8 @@ def loads_msgpack(data: bytes) -> CoupledProblem:
     if not isinstance(data, bytes | bytearray | memoryview):
         raise ProblemError(f"expected bytes, got {type(data).__name__}", "document")
     try:
-        doc = msgpack.unpackb(bytes(data), raw=False, object_pairs_hook=_unique_keys)
-    except _DuplicateKeyError as exc:
+        doc = msgpack.unpackb(bytes(data), raw=False, object_pairs_hook=unique_keys)
+    except DuplicateKeyError as exc:
         raise ProblemError(f"duplicate key {exc.key!r} in one map", "document") from exc
     except Exception as exc:  # msgpack raises many unrelated exception types
         raise ProblemError(f"malformed msgpack data ({exc})", "document") from exc
@@ -542,22 +545,6 @@ def _parse_raw(value: dict, field: str, where: _Where) -> np.ndarray:
         raise where.error(f"raw array data has {len(data)} bytes, shape {shape} of "
                           f"{dtype.str} needs {count * dtype.itemsize}", field)
     return np.frombuffer(data, dtype=dtype).reshape(shape).astype(float)
-
-
-class _DuplicateKeyError(ValueError):
-    def __init__(self, key: object) -> None:
-        super().__init__(key)
-        self.key = key
-
-
-def _unique_keys(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
-    # A repeated key would otherwise keep its last value and silently drop the others.
-    doc: dict[Any, Any] = {}
-    for key, value in pairs:
-        if key in doc:
-            raise _DuplicateKeyError(key)
-        doc[key] = value
-    return doc
 
 
 def _kind(value: Any) -> str:

@@ -21,6 +21,7 @@ from collections.abc import Callable
 from typing import Any
 
 from protocol import keys
+from runtime.arg_types import key_name, positive_seconds
 from runtime.node import Node, NodeError
 from runtime.process import (
     DEFAULT_ENDPOINT,
@@ -85,10 +86,10 @@ def add_node_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Node factory, e.g. runtime.examples:make_node.")
     parser.add_argument("--params", default="{}", metavar="JSON",
                         help='Keyword arguments of the factory, e.g. \'{"role": "signal"}\'.')
-    parser.add_argument("--deployment", "-d",
+    parser.add_argument("--deployment", "-d", type=key_name,
                         default=os.environ.get("PARACOORD_DEPLOYMENT", "default"),
                         help="Deployment name (default $PARACOORD_DEPLOYMENT or 'default').")
-    parser.add_argument("--status-period", type=float, default=1.0, metavar="SECONDS",
+    parser.add_argument("--status-period", type=positive_seconds, default=1.0, metavar="SECONDS",
                         help="Least time between two heartbeats of a node (default 1 s).")
     add_limit_arguments(parser)
     add_zenoh_arguments(parser)

@@ -25,6 +25,7 @@ import time
 from collections.abc import Callable
 
 from protocol.codec import CodecLimits
+from runtime.arg_types import message_megabytes
 
 __all__ = [
     "DEFAULT_ENDPOINT",
@@ -122,7 +123,7 @@ def add_runtime_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_limit_arguments(parser: argparse.ArgumentParser) -> None:
     """``--max-message-mb``: size limit of decoded messages and arrays."""
-    parser.add_argument("--max-message-mb", type=float, default=None, metavar="MB",
+    parser.add_argument("--max-message-mb", type=message_megabytes, default=None, metavar="MB",
                         help="Largest message (and array) accepted, in MiB (default 64 for "
                         "a message, 32 for one array).")
 

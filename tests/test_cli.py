@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -186,6 +187,22 @@ BAD_NUMBERS = [
     (["submit", "--status", "--discover-timeout", "0"], "--discover-timeout"),
     (["submit", "--status", "--agents", "0"], "--agents"),
     (["nodes", "list", "--wait", "-1"], "--wait"),
+    # Values that hung the command or overflowed a timer:
+    (["nodes", "list", "--wait", "1e9"], "--wait"),
+    (["nodes", "demo", "--duration", "1e9"], "--duration"),
+    (["submit", "--status", "--timeout", "1e300"], "--timeout"),
+    (["submit", "--status", "--discover-timeout", "1e300"], "--discover-timeout"),
+    (["submit", "--status", "--agents", "99999999999999999999"], "--agents"),
+    (["submit", "--status", "-d", "a b"], "--deployment/-d"),
+    (["submit", "--status", "--coordinator", "a/b"], "--coordinator"),
+    (["router", "-d", "a b"], "--deployment/-d"),
+    (["nodes", "list", "-d", "a*"], "--deployment/-d"),
+    (["bench", "bus", "--skip-solve", "--requests", "99999999999999"], "--requests"),
+    (["bench", "bus", "--max-seconds", "1e300"], "--max-seconds"),
+    (["submit", "--status", "--cfg", "nonsense"], "--cfg"),
+    (["node", "x:y", "--status-period", "nan"], "--status-period"),
+    (["node", "x:y", "--max-message-mb", "inf"], "--max-message-mb"),
+    (["agent", "--id", "a0", "--max-message-mb", "nan"], "--max-message-mb"),
     (["security", "init", "d", "-d", "x", "--port", "0"], "--port"),
     (["security", "check", "-c", "z.json5", "--timeout", "0"], "--timeout"),
     (["uav", "simulate", "--bus", "--speed", "inf"], "--speed"),
@@ -222,6 +239,27 @@ def test_bad_flags_are_refused_by_the_parser(argv, flag, capsys):
     err = capsys.readouterr().err
     assert f"argument {flag}" in err, err
     assert "Traceback" not in err
+
+
+@pytest.mark.parametrize(("content", "needle"), [
+    ('{"updates": {"s0": {"f": [1, 2], "f": [3]}}}', "the key 'f' is given twice"),
+    ('{"updates": {"s0": {"lb": [5.0, null]}}}', "['lb'][1] must be a number, got null"),
+    ('{"updates": {"s0": {"f": ["a", 1.0]}}}', "['f'][0] must be a number"),
+    ('{"n": 3}', "'n' must be a list of numbers"),
+    ("[" * 100000, "nests arrays or objects too deeply"),
+])
+def test_update_files_are_read_strictly(content, needle, tmp_path):
+    from paracoord.commands.service import _read_updates
+
+    path = tmp_path / "u.json"
+    path.write_text(content)
+    with pytest.raises(ValueError, match=re.escape(needle)):
+        _read_updates(str(path))
+
+
+def test_an_update_file_that_is_a_device_is_refused_at_once():
+    out = _run("submit", "--update", "/dev/zero", "--connect", "tcp/127.0.0.1:1")
+    assert out.returncode == 2 and "is a device" in out.stderr, out.stderr
 
 
 @pytest.mark.parametrize("text", ["0.5", "3", "1e-9"])

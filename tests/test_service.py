@@ -206,6 +206,13 @@ def test_hold_submit_update_status_then_sigint(procs, tmp_path):
     status = json.loads(st.stdout)
     assert status["solves"] == 3 and len(status["agents"]) == 3
 
+    # Updates the coordinator refuses are the input's fault: exit 2, with the field.
+    for fields, needle in (({"f": [1.0]}, "shape"), ({"f": [1e308] * len(f_new)}, "1e+20")):
+        upd.write_text(json.dumps({"updates": {"s0": fields}}))
+        sub = subprocess.run(cli("submit", "--update", str(upd), *common), capture_output=True,
+                             timeout=60, env=procs_env(), cwd=str(root()))
+        assert sub.returncode == 2 and needle in sub.stderr.decode(), sub.stderr.decode()
+
     p.send_signal(signal.SIGINT)
     try:
         _out, err = p.communicate(timeout=30)

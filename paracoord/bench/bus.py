@@ -39,17 +39,25 @@ from typing import Any
 
 import numpy as np
 
-from paracoord.cli_args import nonnegative_int, positive_float, positive_int
+from paracoord.cli_args import int_within, nonnegative_int, positive_int, positive_seconds
 
 __all__ = ["add_bench_arguments", "run_bench", "run_bench_cli"]
 
 ECHO_ID = "echo"
 
 
+#: Most requests a latency or throughput loop sends (about 10 minutes at 1 ms each).
+MAX_REQUESTS = 1_000_000
+
+
+def _request_count(text: str) -> int:
+    return int_within(text, 1, MAX_REQUESTS, f"a number of requests (1-{MAX_REQUESTS})")
+
+
 def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags of ``paracoord bench bus``."""
     parser.add_argument("--json", action="store_true", help="Print one JSON object.")
-    parser.add_argument("--requests", type=positive_int, default=300,
+    parser.add_argument("--requests", type=_request_count, default=300,
                         help="Requests per latency / throughput loop (default 300).")
     parser.add_argument("--window", type=positive_int, default=8,
                         help="Requests in flight in the throughput loop (default 8).")
@@ -74,7 +82,7 @@ def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--agents", type=positive_int, default=None,
                         help="Agent processes of the end-to-end solve (default: one per "
                         "subproblem).")
-    parser.add_argument("--max-seconds", type=positive_float, default=30.0,
+    parser.add_argument("--max-seconds", type=positive_seconds, default=30.0,
                         help="Time bound of each measurement loop (default 30 s).")
     parser.add_argument("--skip-solve", action="store_true",
                         help="Only latency and throughput.")

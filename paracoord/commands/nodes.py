@@ -12,9 +12,10 @@ from paracoord.cli_args import (
     EXIT_FAILED,
     EXIT_OK,
     EXIT_USAGE,
+    key_name,
     node_at_time,
     nonnegative_int,
-    positive_float,
+    positive_seconds,
 )
 from protocol import keys
 
@@ -93,9 +94,16 @@ def _demo(args: argparse.Namespace) -> int:
             return EXIT_USAGE
         report = run_lockstep_demo(duration, args.seed)
     else:
+        if args.kill and args.kill[1] >= duration:
+            print(f"paracoord nodes demo: error: --kill at {args.kill[1]:g} s is not before "
+                  f"the end of the run ({duration:g} s)", file=sys.stderr)
+            return EXIT_USAGE
         try:
             report = run_process_demo(duration, args.seed, kill=args.kill).report
-        except (LaunchError, ValueError) as exc:
+        except ValueError as exc:  # a bad --kill name
+            print(f"paracoord nodes demo: error: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+        except LaunchError as exc:
             print(f"paracoord nodes demo: error: {exc}", file=sys.stderr)
             return EXIT_FAILED
     if args.json:
@@ -153,9 +161,9 @@ def register(subparsers: Any) -> None:
     sub = nodes.add_subparsers(dest="nodes_command", metavar="ACTION")
     sub.required = True
     p = sub.add_parser("list", help="Live roles of a deployment by kind, with heartbeats.")
-    p.add_argument("--deployment", "-d",
+    p.add_argument("--deployment", "-d", type=key_name,
                    default=os.environ.get("PARACOORD_DEPLOYMENT", "default"))
-    p.add_argument("--wait", type=positive_float, default=1.5, metavar="SECONDS",
+    p.add_argument("--wait", type=positive_seconds, default=1.5, metavar="SECONDS",
                    help="How long to listen for heartbeats (default 1.5 s).")
     p.add_argument("--json", action="store_true")
     add_zenoh_arguments(p)
@@ -165,7 +173,7 @@ def register(subparsers: Any) -> None:
                        "processes over Zenoh with --bus.")
     p.add_argument("--bus", action="store_true",
                    help="One process per node over Zenoh in wall time (default: lock-step).")
-    p.add_argument("--duration", type=positive_float, default=None, metavar="SECONDS",
+    p.add_argument("--duration", type=positive_seconds, default=None, metavar="SECONDS",
                    help="Simulated (default 30) or wall (default 8) seconds.")
     p.add_argument("--seed", type=nonnegative_int, default=0)
     p.add_argument("--kill", type=node_at_time, default=None, metavar="NAME@SECONDS",

@@ -15,7 +15,7 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-from paracoord.cli_args import positive_float, positive_int
+from paracoord.cli_args import agent_count, key_name, positive_seconds
 from protocol import keys
 
 __all__ = ["guard", "register"]
@@ -68,13 +68,9 @@ def _launch(args: argparse.Namespace) -> int:
 
 def _read_updates(path: str) -> tuple[dict[str, dict[str, Any]], list[float] | None, bool]:
     """``{"updates": {"s0": {"f": [...], "ub": [...]}}, "n": [...], "warm_start": true}``."""
-    try:
-        with open(path, encoding="utf-8") as fh:
-            doc = json.load(fh)
-    except OSError as exc:
-        raise ValueError(f"--update: cannot read {path!r}: {exc.strerror or exc}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"--update: {path!r} is not JSON: {exc}") from None
+    from protocol.json_file import read_json_file
+
+    doc = read_json_file(path, "--update file")
     if not isinstance(doc, dict):
         raise ValueError("--update: an update file holds one JSON object")
     unknown = set(doc) - {"updates", "n", "warm_start"}
@@ -91,10 +87,27 @@ def _read_updates(path: str) -> tuple[dict[str, dict[str, Any]], list[float] | N
         if bad:
             raise ValueError(f"updates[{name!r}]: unknown field(s) {sorted(bad)} "
                              "(allowed: f, b, beq, lb, ub)")
+        for field, vector in fields.items():
+            _check_numbers(vector, f"updates[{name!r}][{field!r}]")
+    if doc.get("n") is not None:
+        _check_numbers(doc["n"], "'n'")
     warm = doc.get("warm_start", True)
     if not isinstance(warm, bool):
         raise ValueError(f"'warm_start' must be true or false, got {warm!r}")
     return updates, doc.get("n"), warm
+
+
+def _check_numbers(vector: Any, where: str) -> None:
+    """A vector of an update file is a list of numbers (``null`` would become NaN)."""
+    if not isinstance(vector, list):
+        raise ValueError(f"{where} must be a list of numbers, got {type(vector).__name__}")
+    for i, value in enumerate(vector):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{where}[{i}] must be a number, got {json.dumps(value)}")
+
+
+#: Kinds of a coordinator's refusal that are the input's fault (exit 2, as for a bad file).
+_INPUT_REFUSALS = frozenset({"invalid_problem", "protocol", "not_assigned"})
 
 
 def _submit(args: argparse.Namespace) -> int:
@@ -135,7 +148,7 @@ def _submit(args: argparse.Namespace) -> int:
                                        warm_start=warm)
     except ServiceError as exc:
         print(f"paracoord submit: error: {exc}", file=sys.stderr)
-        return 1
+        return 2 if exc.kind in _INPUT_REFUSALS else 1
     except BusError as exc:
         print(f"paracoord submit: error: {exc}", file=sys.stderr)
         return 1
@@ -191,7 +204,7 @@ def register(subparsers: Any) -> None:
         "tcp/0.0.0.0:7447 for multi-host).",
         connect_help="Other router to connect to (repeatable).",
         config_help="A Zenoh JSON5 configuration file (e.g. docker/zenoh-router.json5).")
-    p.add_argument("--deployment", "-d", default=None,
+    p.add_argument("--deployment", "-d", type=key_name, default=None,
                    help="Declare the router alive in this deployment.")
     add_runtime_arguments(p)
     p.set_defaults(func=guard("router", _router))
@@ -217,16 +230,17 @@ def register(subparsers: Any) -> None:
     what.add_argument("--update", metavar="JSON", default=None,
                       help='Update file: {"updates": {"s0": {"f": [...]}}, "n": [...]}.')
     what.add_argument("--status", action="store_true", help="Print the coordinator's status.")
-    p.add_argument("--deployment", "-d",
+    p.add_argument("--deployment", "-d", type=key_name,
                    default=os.environ.get("PARACOORD_DEPLOYMENT", "default"),
                    help="Deployment name (default $PARACOORD_DEPLOYMENT or 'default').")
-    p.add_argument("--coordinator", default=keys.DEFAULT_COORDINATOR,
+    p.add_argument("--coordinator", type=key_name, default=keys.DEFAULT_COORDINATOR,
                    help=f"Name of the coordinator (default {keys.DEFAULT_COORDINATOR!r}).")
-    p.add_argument("--agents", type=positive_int, default=None,
+    p.add_argument("--agents", type=agent_count, default=None,
                    help="Wait for this many agent ids.")
-    p.add_argument("--discover-timeout", type=positive_float, default=30.0, metavar="SECONDS",
+    p.add_argument("--discover-timeout", type=positive_seconds, default=30.0,
+                   metavar="SECONDS",
                    help="How long the coordinator waits for agents (default 30 s).")
-    p.add_argument("--timeout", type=positive_float, default=600.0, metavar="SECONDS",
+    p.add_argument("--timeout", type=positive_seconds, default=600.0, metavar="SECONDS",
                    help="Deadline of the request (default 600 s).")
     p.add_argument("--json", action="store_true", help="Print JSON.")
     add_zenoh_arguments(p)

@@ -243,8 +243,18 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, default_mode: str = "cl
     group.add_argument("--multicast-scouting", dest="multicast_scouting", action="store_true",
                        help="Enable multicast scouting.")
     group.add_argument("--cfg", dest="cfg", metavar="KEY:VALUE", action="append", default=[],
-                       help="Extra Zenoh setting, VALUE in JSON5, e.g. "
+                       type=zenoh_setting, help="Extra Zenoh setting, VALUE in JSON5, e.g. "
                        "--cfg='transport/unicast/max_links:2' (repeatable).")
+
+
+def zenoh_setting(text: str) -> str:
+    """argparse type of ``--cfg``: ``KEY:VALUE`` with a non-empty key (Zenoh judges the
+    value when the session opens)."""
+    key, sep, _value = text.partition(":")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"expected KEY:VALUE (e.g. "
+                                         f"'transport/unicast/max_links:2'), got {text!r}")
+    return text
 
 
 def zenoh_options_from_args(args: argparse.Namespace, default_connect: Sequence[str] = ()
