@@ -245,7 +245,8 @@ class Client:
             lam0=None if lam0 is None else np.asarray(lam0, dtype=float), agents=agents,
             discover_timeout_s=discover_timeout_s,
         )
-        self._await_coordinator(discover_timeout_s)
+        # The request's deadline bounds the whole call, the wait for the coordinator too.
+        self._await_coordinator(min(discover_timeout_s, self.policy.timeout_s))
         reply = self._call(keys.coordinator_solve(self.deployment, self.coordinator), req,
                            SolveReply)
         assert isinstance(reply, SolveReply)

@@ -308,3 +308,16 @@ def test_no_leaked_children_at_the_end():
     leftovers = [pid for pid in live_children()
                  if "coordinator." in Path(f"/proc/{pid}/cmdline").read_text(errors="replace")]
     assert leftovers == []
+
+
+def test_a_solve_request_waits_for_an_absent_coordinator_no_longer_than_its_deadline():
+    # The wait for the coordinator's token took the discovery timeout (30 s by default)
+    # even when the request's own deadline was 1 s.
+    net = InProcessBus()
+    client = Client(net.session(), "nobody", timeout_s=1.0, retries=0)
+    start = time.monotonic()
+    with pytest.raises(ServiceError) as info:
+        client.solve(random_problem(2, 4, 2, seed=1), discover_timeout_s=30.0)
+    assert info.value.kind == "timeout"
+    assert time.monotonic() - start < 10.0
+    net.close()
