@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.optimize import linprog
@@ -98,6 +100,23 @@ def test_infeasible_coupling_is_certified_by_the_baselines(seed):
         # Every locally feasible x has y' sum_i M_i x_i >= sum_i h_i(y) > y'n.
         support = sum(_support_value(sub, y) for sub in problem.subproblems)
         assert support > float(y @ problem.n) + 1e-6, solver.__name__
+
+
+@pytest.mark.parametrize(("kind", "seed"), [("psd", 66303), ("redundant", 80253)])
+def test_admm_is_optimal_only_when_right_with_a_coupling_scaled_by_1e3(kind, seed):
+    # ADMM's dual residual (in the multipliers' units) was tested against tol (1 + max|n|):
+    # with M and n times 1e3 it stopped 'optimal' 25 % (8.6 %) above the optimum.
+    base = random_problem(2, 12, 6, seed=seed, kind=kind)
+    problem = CoupledProblem([dataclasses.replace(s, M=s.M * 1e3) for s in base.subproblems],
+                             base.n * 1e3)
+    reference = oracle(problem)
+    with InProcessTransport(problem) as transport:
+        result = solve_admm(transport, problem.n, AdmmSettings(max_iterations=1500))
+    if result.status == "optimal":
+        own = problem.objective(result.x)
+        assert abs(own - reference.objective) <= 1e-4 * (1 + abs(reference.objective)), own
+    else:
+        assert result.status == "max_iterations", result.message
 
 
 def test_a_baseline_cut_short_on_a_feasible_problem_is_not_called_infeasible():

@@ -33,7 +33,8 @@ class AdmmSettings:
     Attributes
     ----------
     tol : float
-        Stop when coupling, primal and dual residuals are below ``tol * (1 + max|n|)``.
+        Stop when the coupling and primal residuals are below ``tol * (1 + max|n|)`` and
+        the dual residual (in the multipliers' units) below ``tol * (1 + max|lambda|)``.
     max_iterations : int
         Maximum rounds.
     rho : float
@@ -127,7 +128,11 @@ def solve_admm(
                 support_rounds += spent
                 if certificate is not None:
                     break
-            if coupling <= tol_abs and primal_res <= tol_abs and dual_res <= tol_abs:
+            # The dual residual is in the multipliers' units (rho times a change of z): its
+            # test follows their size, as the coupling's follows n (against tol_abs, a
+            # coupling scaled by 1e3 loosened it a millionfold: 'optimal' 25 % off).
+            dual_tol = s.tol * (1.0 + float(np.max(np.abs(lam), initial=0.0)))
+            if coupling <= tol_abs and primal_res <= tol_abs and dual_res <= dual_tol:
                 if recentre(transport, xs.values(), s.tol):
                     converged = True
                     break
