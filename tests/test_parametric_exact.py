@@ -305,3 +305,25 @@ def test_duplicate_rows_large_beside_the_hessian_do_not_cycle(build):
     result = _solve(problem)
     assert reference.status == "optimal" and result.status == "optimal", result.message
     assert abs(result.objective - reference.objective) <= 1e-8 * (1 + abs(reference.objective))
+
+
+def _units_changed(problem, c):
+    # x = c y: the same problem in other units of the variables.
+    return CoupledProblem([dataclasses.replace(s, H=as_dense(s.H) * c * c, f=s.f * c,
+                                               A=as_dense(s.A) * c, Aeq=as_dense(s.Aeq) * c,
+                                               M=as_dense(s.M) * c, lb=s.lb / c, ub=s.ub / c)
+                           for s in problem.subproblems], problem.n)
+
+
+@pytest.mark.parametrize(("subsystems", "size", "coupling", "seed"),
+                         [(2, 17, 4, 61707), (2, 9, 8, 53530), (7, 11, 4, 87192)])
+def test_a_local_qp_piqp_cannot_solve_gets_its_proposal_from_clarabel(subsystems, size,
+                                                                       coupling, seed):
+    # In units of 1e-3 (Hessian eigenvalues 1e-7 to 1e-6 beside bounds of 1e3) PIQP reaches
+    # its iteration limit on a local QP at any limit, and the solve ended in an error.
+    problem = _units_changed(random_problem(subsystems, size, coupling, seed=seed,
+                                            kind="equality"), 1e-3)
+    reference = solve_centralized(problem, "piqp", tol=1e-10)
+    result = _solve(problem)
+    assert reference.status == "optimal" and result.status == "optimal", result.message
+    assert abs(result.objective - reference.objective) <= 1e-8 * (1 + abs(reference.objective))

@@ -33,6 +33,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 from scipy.sparse.csgraph import maximum_bipartite_matching
 
+from agents.qp.clarabel_proposal import clarabel_point
 from agents.qp.errors import AgentError
 from agents.qp.homotopy import (
     ActiveSetState,
@@ -482,12 +483,20 @@ class PathSolver:
             verdict = "infeasible" if status == piqp.PIQP_PRIMAL_INFEASIBLE else "unbounded"
             raise AgentError(self.name, "solver", "the interior-point solver called a "
                              f"feasible, strongly convex local QP {verdict}")
-        if status != piqp.PIQP_SOLVED:
-            raise AgentError(self.name, "solver", f"interior-point solver failed ({status})")
-        res = self._ipm.result
-        x = np.asarray(res.x)
-        mu = np.concatenate([np.asarray(res.z_bu) - np.asarray(res.z_bl), np.asarray(res.y),
-                             np.asarray(res.z_u) - np.asarray(res.z_l)])
+        if status == piqp.PIQP_SOLVED:
+            res = self._ipm.result
+            x = np.asarray(res.x)
+            mu = np.concatenate([np.asarray(res.z_bu) - np.asarray(res.z_bl),
+                                 np.asarray(res.y), np.asarray(res.z_u) - np.asarray(res.z_l)])
+        else:
+            t0 = time.process_time()
+            point = clarabel_point(qp, g, self.bl, self.bu, tol)
+            self.stats.interior_point_s += time.process_time() - t0
+            if point is None:
+                raise AgentError(self.name, "solver", f"interior-point solver failed ({status}; "
+                                 "Clarabel did not solve the local QP either)")
+            self.stats.failures.append(f"PIQP {status}: the proposal came from Clarabel")
+            x, mu = point
         Cx = qp.rows_times(x)
         with np.errstate(invalid="ignore"):
             slack_up = np.where(np.isfinite(self.bu), (self.bu - Cx) / (1 + np.abs(self.bu)),
