@@ -119,6 +119,26 @@ def test_admm_is_optimal_only_when_right_with_a_coupling_scaled_by_1e3(kind, see
         assert result.status == "max_iterations", result.message
 
 
+@pytest.mark.parametrize(("kind", "subsystems", "size", "coupling", "seed"),
+                         [("redundant", 3, 12, 2, 55056), ("licq", 3, 12, 2, 56154),
+                          ("mixed", 3, 9, 4, 70635)])
+def test_admm_penalties_far_above_the_local_hessian_are_no_agent_error(kind, subsystems, size,
+                                                                        coupling, seed):
+    # With M times 1e3 an agent's augmented Hessian is 1e6 on its coupled variables and
+    # 1 on the others; the greedy independent set judged every row against the largest
+    # curvature, took in a nearly dependent one, and the agent failed in round 1.
+    base = random_problem(subsystems, size, coupling, seed=seed, kind=kind)
+    problem = CoupledProblem([dataclasses.replace(s, M=s.M * 1e3) for s in base.subproblems],
+                             base.n * 1e3)
+    with InProcessTransport(problem) as transport:
+        result = solve_admm(transport, problem.n, AdmmSettings(max_iterations=500))
+    assert result.status in ("optimal", "max_iterations"), result.message
+    if result.status == "optimal":
+        reference = oracle(problem)
+        own = problem.objective(result.x)
+        assert abs(own - reference.objective) <= 1e-4 * (1 + abs(reference.objective)), own
+
+
 def test_a_baseline_cut_short_on_a_feasible_problem_is_not_called_infeasible():
     problem = random_problem(3, 6, 4, seed=1)
     runs = ((solve_lbfgs, LbfgsSettings(max_iterations=3)),

@@ -556,11 +556,18 @@ class PathSolver:
         except SingularActiveSetError:
             base = _independent_rows(qp, base)
             kkt = ActiveSetFactor(qp, base, np.ones(base.size, dtype=bool), self.max_borders)
-        hmax = max(float(np.max(np.abs(qp.H.diagonal()), initial=0.0)), 1e-300)
+        hdiag = np.abs(qp.H.diagonal())
         for row in cand.tolist():
             _p, cpc = kkt.projection(row)
             a = _stacked_row(qp, row)
-            if cpc > 1e-9 * float(a @ a) / hmax:
+            # The row's projection against the curvature of its own variables: the largest
+            # of the whole Hessian (1e6 on the variables an ADMM penalty couples, 1 on the
+            # others) let a nearly dependent row on the others in, which the set's
+            # refactorization then refused.
+            support = np.flatnonzero(a)
+            h_row = max(float(np.min(hdiag[support], initial=np.inf)), 1e-300) \
+                if support.size else 1.0
+            if cpc > 1e-9 * float(a @ a) / h_row:
                 try:
                     kkt.join(row, bool(upper[row]))
                 except SingularActiveSetError:
