@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import stat
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +46,8 @@ def unique_keys(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
     return doc
 
 
-def read_json_file(path: str | os.PathLike[str], what: str = "file") -> Any:
+def read_json_file(path: str | os.PathLike[str], what: str = "file",
+                   max_bytes: int | None = None) -> Any:
     """The decoded content of the JSON file ``path``.
 
     Parameters
@@ -54,6 +56,9 @@ def read_json_file(path: str | os.PathLike[str], what: str = "file") -> Any:
         The file.
     what : str
         What the file is, for the messages (``"--update file"``).
+    max_bytes : int, optional
+        Largest size read: a file larger than any of its kind is refused before it is
+        decoded (``/proc`` files report a size of 0, so the size is checked on reading).
 
     Returns
     -------
@@ -64,7 +69,8 @@ def read_json_file(path: str | os.PathLike[str], what: str = "file") -> Any:
     ------
     JsonFileError
         When the file is a device or a directory, cannot be read, is not UTF-8 or not
-        JSON, nests too deeply, holds an integer of more than 4300 digits, or repeats a key.
+        JSON, nests too deeply, holds an integer of more than 4300 digits, repeats a key,
+        or is larger than ``max_bytes``.
     """
     name = str(path)
     try:
@@ -73,13 +79,18 @@ def read_json_file(path: str | os.PathLike[str], what: str = "file") -> Any:
             raise JsonFileError(f"{what} {name!r} is a device, not a JSON file")
         if stat.S_ISDIR(mode):
             raise JsonFileError(f"{what} {name!r} is a directory, not a JSON file")
-        data = Path(path).read_bytes()
-    except OSError as exc:
+        with open(path, "rb") as fh:
+            data = fh.read() if max_bytes is None else fh.read(max_bytes + 1)
+    except OSError as exc:  # also EIO from /proc/self/mem, or no permission
         raise JsonFileError(f"cannot read {what} {name!r}: {exc.strerror or exc}") from None
+    if max_bytes is not None and len(data) > max_bytes:
+        raise JsonFileError(f"{what} {name!r} is larger than {max_bytes} bytes: not a "
+                            f"{what} file")
     try:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
-        raise JsonFileError(f"{what} {name!r} is not UTF-8 text (byte {exc.start})") from None
+        raise JsonFileError(f"{what} {name!r} is not UTF-8 text (byte {data[exc.start]:#04x} "
+                            f"at offset {exc.start})") from None
     try:
         return json.loads(text, object_pairs_hook=unique_keys)
     except json.JSONDecodeError as exc:
@@ -88,6 +99,6 @@ def read_json_file(path: str | os.PathLike[str], what: str = "file") -> Any:
         raise JsonFileError(f"{what} {name!r}: {exc}") from None
     except RecursionError:
         raise JsonFileError(f"{what} {name!r} nests arrays or objects too deeply") from None
-    except ValueError as exc:  # e.g. an integer beyond Python's 4300-digit limit
-        raise JsonFileError(f"{what} {name!r} holds a value that cannot be read: "
-                            f"{exc}") from None
+    except ValueError:  # int() of a literal beyond Python's limit of digits
+        raise JsonFileError(f"{what} {name!r} holds an integer of more than "
+                            f"{sys.get_int_max_str_digits()} digits") from None

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import re
 import subprocess
 import sys
 from pathlib import Path
@@ -241,22 +240,6 @@ def test_bad_flags_are_refused_by_the_parser(argv, flag, capsys):
     assert "Traceback" not in err
 
 
-@pytest.mark.parametrize(("content", "needle"), [
-    ('{"updates": {"s0": {"f": [1, 2], "f": [3]}}}', "the key 'f' is given twice"),
-    ('{"updates": {"s0": {"lb": [5.0, null]}}}', "['lb'][1] must be a number, got null"),
-    ('{"updates": {"s0": {"f": ["a", 1.0]}}}', "['f'][0] must be a number"),
-    ('{"n": 3}', "'n' must be a list of numbers"),
-    ("[" * 100000, "nests arrays or objects too deeply"),
-])
-def test_update_files_are_read_strictly(content, needle, tmp_path):
-    from paracoord.commands.service import _read_updates
-
-    path = tmp_path / "u.json"
-    path.write_text(content)
-    with pytest.raises(ValueError, match=re.escape(needle)):
-        _read_updates(str(path))
-
-
 def test_an_update_file_that_is_a_device_is_refused_at_once():
     out = _run("submit", "--update", "/dev/zero", "--connect", "tcp/127.0.0.1:1")
     assert out.returncode == 2 and "is a device" in out.stderr, out.stderr
@@ -351,9 +334,14 @@ def test_an_output_file_needs_a_writable_directory(tmp_path):
 
 
 @pytest.mark.parametrize(("content", "needle"), [
-    (None, "--update: cannot read"),
+    (None, "cannot read --update file"),
     ("{bad", "is not JSON"),
-    (b"\xff\xfe", "is not JSON"),
+    (b"\xff\xfe", "is not UTF-8 text"),
+    ('{"updates": {"s0": {"f": [1, 2], "f": [3]}}}', "the key 'f' is given twice"),
+    ('{"updates": {"s0": {"lb": [5.0, null]}}}', "['lb'][1] must be a number, got null"),
+    ('{"updates": {"s0": {"f": ["a", 1.0]}}}', "['f'][0] must be a number"),
+    ('{"n": 3}', "'n' must be a list of numbers"),
+    ("[" * 100000, "nests arrays or objects too deeply"),
     ("[1, 2]", "one JSON object"),
     ('{"warm_start": "no"}', "'warm_start' must be true or false"),
     ('{"updates": {"s0": {"H": [1]}}}', "unknown field(s) ['H']"),

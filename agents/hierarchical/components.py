@@ -101,8 +101,11 @@ class Timebase:
     scale: float = 1.0
 
     def __post_init__(self) -> None:
-        if not (np.isfinite(self.t0) and np.isfinite(self.scale) and self.scale > 0):
-            raise ValueError(f"field 'scale': must be positive, got {self.scale!r}")
+        # Each field on its own: a t0 of 1e400 (inf) was reported as a bad 'scale' of 1.0.
+        if not np.isfinite(self.t0):
+            raise ValueError(f"field 't0': must be a finite time, got {self.t0!r}")
+        if not (np.isfinite(self.scale) and self.scale > 0):
+            raise ValueError(f"field 'scale': must be positive and finite, got {self.scale!r}")
 
     def period(self, simulated_s: float) -> float:
         """A period of ``simulated_s`` simulated seconds, in release-time units."""

@@ -30,6 +30,7 @@ from agents.hierarchical.components import (
     Timebase,
 )
 from agents.hierarchical.scenario import (
+    CONTROLLERS,
     SCENARIOS,
     SetpointSource,
     Setup,
@@ -126,6 +127,11 @@ def make_nodes(
     if scenario not in SCENARIOS:
         raise ValueError(f"field 'scenario': expected one of {sorted(SCENARIOS)}, "
                          f"got {scenario!r}")
+    # The plant role does not look at the controller beyond a few names, so an unknown one
+    # started a plant that no upper layer would ever drive.
+    if controller not in CONTROLLERS:
+        raise ValueError(f"field 'controller': expected one of {', '.join(CONTROLLERS)}, "
+                         f"got {controller!r}")
     setup = make_setup(SCENARIOS[scenario], gain=gain, timing=timing, N=N,
                        N_sub=None if Ni is None else tuple(Ni), topology=topology,
                        sets=sets, literal_tightening=literal_tightening)  # type: ignore[arg-type]

@@ -18,6 +18,7 @@ The components are run as runtime nodes by :func:`agents.hierarchical.nodes.simu
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from numbers import Integral
 
 import numpy as np
 
@@ -51,6 +52,7 @@ from agents.hierarchical.design import (
     report_subsystems,
     report_tightening,
 )
+from agents.hierarchical.limits import MAX_RATIO
 from agents.hierarchical.rate import RateResult, Timing, safe_reference_step
 from plants.mass_spring import (
     ClosedLoop,
@@ -224,6 +226,13 @@ def make_setup(
     if sets not in SET_FAMILIES:
         raise ValueError(f"field 'sets': expected one of {', '.join(SET_FAMILIES)}, "
                          f"got {sets!r}")
+    # Bounded here too, for the node factory's params (the CLI's options check it first):
+    # an unbounded ratio made the designs run for ever.
+    for what, values in (("N", () if N is None else (N,)), ("Ni", N_sub or ())):
+        if not all(isinstance(v, Integral) and not isinstance(v, bool) and 1 <= v <= MAX_RATIO
+                   for v in values):
+            raise ValueError(f"field '{what}': expected integers from 1 to {MAX_RATIO}, got "
+                             f"{values[0] if what == 'N' else list(values)!r}")
     return Setup(
         scenario=scenario,
         loop=lower_loop(scenario.coupling, gain, topology=topology, form=form),

@@ -27,6 +27,7 @@ from agents.uav.hybrid import HybridParams
 from agents.uav.potential import PotentialParams
 from agents.uav.scenario_file import validate_scenario
 from plants.quadcopter import T_S
+from protocol.json_file import read_json_file
 
 __all__ = ["SCENARIOS", "Obstacle", "Scenario", "Vehicle", "indices", "load", "safety_report"]
 
@@ -111,6 +112,10 @@ def _vec(point: list[float] | None) -> np.ndarray | None:
     return None if point is None else np.asarray(point, dtype=float)
 
 
+#: Largest scenario file read (bytes): the shipped ones have about 2 kB.
+MAX_FILE_BYTES = 1 << 20
+
+
 def load(name_or_path: str) -> Scenario:
     """Load a scenario by name (``single``, ``formation``) or from a JSON path.
 
@@ -121,17 +126,14 @@ def load(name_or_path: str) -> Scenario:
         (:mod:`agents.uav.scenario_file`): one clear line.
     """
     if name_or_path in SCENARIOS:
-        text = resources.files("agents.uav").joinpath(f"scenarios/{name_or_path}.json").read_text()
+        d = json.loads(
+            resources.files("agents.uav").joinpath(f"scenarios/{name_or_path}.json").read_text())
     else:
         path = Path(name_or_path)
         if not path.is_file():
             raise ValueError(f"field 'scenario': expected one of {list(SCENARIOS)} or a JSON "
                              f"file, got {name_or_path!r}")
-        text = path.read_text()
-    try:
-        d = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"scenario {name_or_path!r}: not JSON ({exc})") from None
+        d = read_json_file(path, "scenario", max_bytes=MAX_FILE_BYTES)
     doc = validate_scenario(d, name_or_path)
     obstacles = tuple(
         Obstacle(corner=np.asarray(o.corner, dtype=float), k=o.k, sphere_radius=o.sphere_radius,

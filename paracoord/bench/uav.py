@@ -71,14 +71,23 @@ def _cmd(args: argparse.Namespace) -> int:
     from agents.uav.nodes import PLANNERS, simulate
     from agents.uav.scenario import load
     from paracoord.cli_args import EXIT_USAGE, report_error
+    from paracoord.commands.uav import check_duration
     from plants.quadcopter import T_S, simulate_interval
 
     names = args.planners.split(",")
     bad = [p for p in names if p not in PLANNERS]
-    if bad or not args.duration > 0:
-        what = f"--planners: unknown {bad}, expected some of {list(PLANNERS)}" if bad else \
-            f"--duration: must be positive, got {args.duration}"
-        return report_error(args, what, EXIT_USAGE)
+    if bad:
+        return report_error(args, f"--planners: unknown {bad}, expected some of "
+                            f"{list(PLANNERS)}", EXIT_USAGE)
+    try:
+        # Bounded like uav simulate --duration: 1e9 ran for ever, 0.01 timed nothing (and
+        # failed with a zero-size array).
+        check_duration(args.duration)
+    except ValueError as exc:
+        return report_error(args, str(exc), EXIT_USAGE)
+    if len(set(names)) < len(names):  # the second run's times would overwrite the first's
+        return report_error(args, f"--planners: a planner given more than once: "
+                            f"{args.planners}", EXIT_USAGE)
     sc = load("formation")
     out: dict[str, Any] = {"status": "ok", "duration_s": args.duration}
     # Linear MPC alone: a closed-loop step response on the nonlinear plant.
@@ -105,7 +114,9 @@ def _cmd(args: argparse.Namespace) -> int:
         lin = [x for v in res.linear_times.values() for x in v]
         hyb = [x for v in res.planner_times.values() for x in v]
         runs[name] = {
-            "linear_mean_ms": 1e3 * float(np.mean(lin)), "linear_max_ms": 1e3 * float(np.max(lin)),
+            # None if no vehicle took off within the run (nothing was timed).
+            "linear_mean_ms": 1e3 * float(np.mean(lin)) if lin else None,
+            "linear_max_ms": 1e3 * float(np.max(lin)) if lin else None,
             "planner_mean_ms": 1e3 * float(np.mean(hyb)) if hyb else None,
             "planner_max_ms": 1e3 * float(np.max(hyb)) if hyb else None,
             "planner_solves": len(hyb),
@@ -119,8 +130,9 @@ def _cmd(args: argparse.Namespace) -> int:
         print(json.dumps(out))
     else:
         for k, v in runs.items():
-            print(f"{k:14s} linear {v['linear_mean_ms']:.3f} ms, planner "
-                  f"{v['planner_mean_ms'] or 0:.3f} ms mean, "
+            lin_s, plan_s = ("n/a" if x is None else f"{x:.3f} ms"
+                             for x in (v["linear_mean_ms"], v["planner_mean_ms"]))
+            print(f"{k:14s} linear {lin_s}, planner {plan_s} mean, "
                   f"{v['speed_vs_real_time']:.1f}x real time")
         for row in out.get("levers", []):
             print(f"  {row['variant']:55s} {row['mean_ms']:8.1f} ms mean {row['max_ms']:8.1f} max")
@@ -131,7 +143,8 @@ def register_bench(bench_subparsers: Any) -> None:
     """Add ``uav`` under ``paracoord bench``."""
     b = bench_subparsers.add_parser("uav", help="UAV formation: per-layer step times, levers, "
                                     "speed vs real time")
-    b.add_argument("--duration", type=float, default=300.0, help="simulated seconds per run")
+    b.add_argument("--duration", type=float, default=300.0,
+                   help="simulated seconds per run, 1/14 to 3600 (default 300)")
     b.add_argument("--planners", default="decentralized,centralized,potential")
     b.add_argument("--no-levers", action="store_true", help="skip the lever table")
     b.add_argument("--json", action="store_true")

@@ -24,8 +24,10 @@ from typing import Any
 
 import numpy as np
 
+from agents.hierarchical.limits import MAX_RATIO
 from paracoord.cli_args import (
     EXIT_OK,
+    MAX_SECONDS,
     guarded,
     node_at_time,
     output_file,
@@ -41,6 +43,12 @@ class UsageError(ValueError):
     """Bad command-line input (the message names the option)."""
 
 
+#: Fastest ``--bus`` run: measured with ``hinone``, at x100 the bus run still equals the
+#: lock-step replay of its timing faults; at x1000 most lower steps are lost and the replay
+#: matches none (at x1e6 an empty trajectory failed with a ``matmul`` shape error).
+MAX_BUS_SPEED = 100.0
+
+
 def _int_list(text: str, option: str) -> list[int]:
     values: list[int] = []
     for part in text.split(","):
@@ -52,13 +60,16 @@ def _int_list(text: str, option: str) -> list[int]:
                 a, b = (int(v) for v in part.split("-", 1))
                 if b < a:
                     raise ValueError
-                values.extend(range(a, b + 1))
             else:
-                values.append(int(part))
+                a = b = int(part)
         except ValueError:
             raise UsageError(f"{option}: expected positive integers or ranges like 1-60, "
                              f"got {text!r}") from None
-    if not values or min(values) < 1:
+        # Checked before a range is expanded: 1-100000000000 ran out of memory doing that.
+        if a < 1 or b > MAX_RATIO:
+            raise UsageError(f"{option}: expected integers from 1 to {MAX_RATIO}, got {text!r}")
+        values.extend(range(a, b + 1))
+    if not values:
         raise UsageError(f"{option}: expected positive integers, got {text!r}")
     return sorted(set(values))
 
@@ -70,9 +81,27 @@ def _periods(text: str) -> tuple[int, int, int]:
         values = tuple(int(p) for p in parts)
     except ValueError:
         values = ()
-    if len(values) != 3 or min(values) < 1:
-        raise UsageError(f"--Ni: expected three positive integers N1,N2,N3, got {text!r}")
+    if len(values) != 3 or not all(1 <= v <= MAX_RATIO for v in values):
+        raise UsageError(f"--Ni: expected three integers N1,N2,N3 from 1 to {MAX_RATIO}, "
+                         f"got {text!r}")
     return values  # type: ignore[return-value]
+
+
+def _controllers(text: str) -> list[str]:
+    """``--controller``: known names, at least one, each once (a repeat ran twice)."""
+    from agents.hierarchical.scenario import CONTROLLERS
+
+    names = [c.strip() for c in text.split(",") if c.strip()]
+    known = ", ".join(CONTROLLERS)
+    if not names:
+        raise UsageError(f"--controller names no controller; choose from {known}")
+    for c in names:
+        if c not in CONTROLLERS:
+            raise UsageError(f"--controller: expected one of {known}, got {c!r}")
+    repeated = sorted({c for c in names if names.count(c) > 1})
+    if repeated:
+        raise UsageError(f"--controller: {', '.join(repeated)} given more than once")
+    return names
 
 
 def _float_list(text: str, option: str) -> list[float]:
@@ -150,7 +179,9 @@ def _table(args: argparse.Namespace) -> int:
                                                  progress=lambda: bar.update())
         bar.close()
         out = _table3_json(rows_by_d0, Ns)
-        out["sets"] = _set_info(loop, delta0s)
+        # Not "sets": that key is the --sets option below (it overwrote these, and the text
+        # output of every --section 3 table failed on it).
+        out["set_info"] = _set_info(loop, delta0s)
         rows = rows_by_d0
     out.update({"section": args.section, "timing": args.timing, "method": args.method,
                 "gain": args.gain, "topology": args.topology, "sets": args.sets,
@@ -320,7 +351,7 @@ def _print_table(out: dict[str, Any], section: int) -> None:
         for n, at in out["at_report_N"][d].items():
             print(f"{n}: at the report's N={at['N']}: dr={_fmt(at['dr'])} (report "
                   f"{at['report_dr']:.2f})")
-        for n, info in out["sets"][d].items():
+        for n, info in out["set_info"][d].items():
             extra = ""
             if info["moas_area"] is not None:
                 extra = (f", area MOARS/MOAS {info['moars_area']:.6f}/{info['moas_area']:.6f}")
@@ -335,12 +366,20 @@ _BUS_SPEED = 5.0
 
 def _simulate(args: argparse.Namespace) -> int:
     from agents.hierarchical.nodes import simulate
-    from agents.hierarchical.scenario import CONTROLLERS, SCENARIOS, make_setup
+    from agents.hierarchical.scenario import SCENARIOS, make_setup
 
-    controllers = [c.strip() for c in args.controller.split(",") if c.strip()]
-    for c in controllers:
-        if c not in CONTROLLERS:
-            raise UsageError(f"--controller: expected one of {', '.join(CONTROLLERS)}, got {c!r}")
+    controllers = _controllers(args.controller)
+    # Each ratio option is read by some controllers only: refuse one that none of them reads
+    # rather than run without it.
+    if args.Ni and "dhimpc" not in controllers:
+        raise UsageError("--Ni sets the periods of dhimpc only; it is not among the "
+                         f"controllers ({', '.join(controllers)}): use --N")
+    if args.N is not None and set(controllers) == {"dhimpc"}:
+        raise UsageError("--N sets the period of himpc, himpc-dc, hiqp and hinone; dhimpc "
+                         "takes --Ni N1,N2,N3")
+    # Checked here, not as an argparse type, so that the refusal is one line.
+    if args.N is not None and not 1 <= args.N <= MAX_RATIO:
+        raise UsageError(f"--N: expected an integer from 1 to {MAX_RATIO}, got {args.N}")
     scenario_name = args.scenario or ("section3" if "dhimpc" in controllers else "section2")
     scenario = SCENARIOS[scenario_name]
     N_sub = _periods(args.Ni) if args.Ni else None
@@ -404,6 +443,11 @@ def _simulate_bus(args: argparse.Namespace, controllers: list[str], setup: Any,
     if len(controllers) != 1:
         raise UsageError("--bus: give exactly one controller")
     speed = _BUS_SPEED if args.speed is None else args.speed
+    t_end = setup.scenario.t_end if args.t_end is None else args.t_end
+    check_bus_speed(speed, t_end, "--t-end" if args.t_end is not None else "the scenario's")
+    if args.kill and not args.kill[1] < t_end:
+        raise UsageError(f"--kill: the time {args.kill[1]:g} s is not before the end of the "
+                         f"run ({t_end:g} s, --t-end)")
     c = controllers[0]
     run = run_bus(c, setup, scale=1.0 / speed, t_end=args.t_end, kill=args.kill,
                   gain=args.gain, topology=args.topology)
@@ -427,8 +471,12 @@ def _simulate_bus(args: argparse.Namespace, controllers: list[str], setup: Any,
         if "kill" in rep:
             last = rep["kill"]["last_release_s"]
             last_s = "none" if last is None else f"{last:.3f} s"
-            print(f"  killed {rep['kill']['node']} at {rep['kill']['at_s']:.2f} s (its last "
-                  f"release at {last_s}); the lower layer held its reference")
+            at = rep["kill"]["at_s"]
+            # at_s is None if the run ended before the kill time came.
+            at_s = "was not killed (the run ended first)" if at is None else \
+                f"killed at {at:.2f} s"
+            print(f"  {rep['kill']['node']} {at_s} (its last release at {last_s}); the lower "
+                  "layer held its reference")
         print(f"  same trajectory as the lock-step run: {eq['equal']} ({eq['steps_compared']} "
               f"steps, max |dx| = {eq['max_abs_state_diff']:.3g})")
         rq = rep["replay_equal"]
@@ -436,6 +484,38 @@ def _simulate_bus(args: argparse.Namespace, controllers: list[str], setup: Any,
               f"{sum(rep['timing_faults'].values())} timing faults: {rq['equal']} "
               f"({rq['steps_compared']} steps, max |dx| = {rq['max_abs_state_diff']:.3g})")
     return EXIT_OK
+
+
+def check_bus_speed(speed: float, duration: float, option: str,
+                    fastest: float = MAX_BUS_SPEED) -> None:
+    """Refuse a ``--speed`` the processes cannot keep up with, or one whose run would last
+    longer than :data:`paracoord.cli_args.MAX_SECONDS` (a week) of wall time.
+
+    Parameters
+    ----------
+    speed : float
+        Simulated seconds per wall second.
+    duration : float
+        Simulated seconds of the run.
+    option : str
+        The option that set ``duration``, for the message.
+    fastest : float
+        The largest speed that was measured to work.
+
+    Raises
+    ------
+    UsageError
+        One line naming ``--speed``.
+    """
+    if speed > fastest:
+        raise UsageError(f"--speed: at most {fastest:g} (faster, the node processes fall "
+                         "behind and the bus run no longer matches its lock-step replay), got "
+                         f"{speed:g}")
+    wall = duration / speed
+    if wall > MAX_SECONDS:
+        raise UsageError(f"--speed: x{speed:g} makes the {duration:g} s run ({option}) last "
+                         f"{wall:.3g} s of wall time, more than a week ({MAX_SECONDS:g} s); "
+                         f"give at least {duration / MAX_SECONDS:.3g}")
 
 
 def _run_json(controller: str, res: Any, setup: Any) -> dict[str, Any]:
@@ -448,8 +528,9 @@ def _run_json(controller: str, res: Any, setup: Any) -> dict[str, Any]:
         "time_of_max_violation_s": {k: d["time_of_max_s"] for k, d in v.items()},
         "violation_intervals_s": {k: d["intervals_s"] for k, d in v.items()},
         "solve_times_s": times,
-        "solve_time_stats_s": {"max": max(flat) if flat else 0.0,
-                               "mean": float(np.mean(flat)) if flat else 0.0,
+        # No upper step (a --t-end before the first release): null, not a 0 s "measured".
+        "solve_time_stats_s": {"max": max(flat) if flat else None,
+                               "mean": float(np.mean(flat)) if flat else None,
                                "steps": len(flat)},
     }
     if controller in ("himpc", "himpc-dc"):
@@ -476,6 +557,9 @@ def _print_run(scenario: str, run: dict[str, Any]) -> None:
     if not any(v > 0 for v in run["max_violation"].values()):
         print("  no constraint violated (max violation <= 1e-9)")
     st = run["solve_time_stats_s"]
+    if not st["steps"]:
+        print("  upper-layer QP solve time: n/a (no upper-layer step before --t-end)")
+        return
     print(f"  upper-layer QP solve time: max {st['max'] * 1e3:.3f} ms, mean "
           f"{st['mean'] * 1e3:.3f} ms over {st['steps']} steps")
 
@@ -525,7 +609,8 @@ def register(subparsers: Any) -> None:
     sub = hier.add_subparsers(dest="hier_command", metavar="SUBCOMMAND")
     t = sub.add_parser("table", help="safe reference steps dr(N) (Table 2, Figures 3, 4, 11)")
     t.add_argument("--delta0", help="tightening scales, e.g. 0.1,0.3 (default Table 2's)")
-    t.add_argument("--N", help="ratios T_H/T_L, e.g. 42,49 or 1-60 (default Table 2's)")
+    t.add_argument("--N", help=f"ratios T_H/T_L from 1 to {MAX_RATIO}, e.g. 42,49 or 1-60 "
+                   "(default Table 2's)")
     t.add_argument("--section", type=int, choices=(2, 3), default=2,
                    help="2: centralized MILP (16), spring plant; 3: per-subsystem MILP (39), "
                         "damper plant")
@@ -541,9 +626,10 @@ def register(subparsers: Any) -> None:
                    help="himpc, himpc-dc, hiqp, hinone, dhimpc, or several separated by commas")
     s.add_argument("--scenario", choices=("section2", "section3"),
                    help="default: section3 if dhimpc is among the controllers, else section2")
-    s.add_argument("--N", type=int, help="upper period in lower steps (default 49; 42 in "
-                   "section 3)")
-    s.add_argument("--Ni", help="DHiMPC periods N1,N2,N3 (default 51,32,25)")
+    s.add_argument("--N", type=int, help="upper period in lower steps, 1 to "
+                   f"{MAX_RATIO} (default 49; 42 in section 3)")
+    s.add_argument("--Ni", help="DHiMPC periods N1,N2,N3, each 1 to "
+                   f"{MAX_RATIO} (default 51,32,25)")
     s.add_argument("--out", metavar="FILE", type=output_file,
                    help="trajectories to FILE (.npz or .json)")
     s.add_argument("--t-end", type=float, help="simulated time to run (default the scenario's)")
@@ -552,7 +638,8 @@ def register(subparsers: Any) -> None:
                         "plant process and one process per upper layer) and compare with the "
                         "lock-step run")
     s.add_argument("--speed", type=positive_float, default=None,
-                   help="--bus: simulated seconds per wall second (default 5)")
+                   help="--bus: simulated seconds per wall second, at most "
+                        f"{MAX_BUS_SPEED:g} (default 5)")
     s.add_argument("--kill", metavar="NAME@SECONDS", type=node_at_time,
                    help="--bus: SIGKILL upper node NAME at that scenario time")
     _add_common(s)

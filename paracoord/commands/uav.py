@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from typing import Any
 
@@ -36,21 +35,78 @@ def _ms(values: list[float]) -> tuple[float | None, float | None]:
     return 1e3 * float(np.mean(values)), 1e3 * float(np.max(values))
 
 
+#: Shortest ``--duration``: about one simulator step ``T_s = 1/14 s`` (rounded down, so that
+#: the 0.0714 of the message is accepted); a shorter run times no linear MPC solve and left
+#: nothing to report (a ``None`` then failed to print).
+MIN_DURATION_S = 0.0714
+#: Fastest ``--bus`` run: measured on ``single``, at x16 the bus run still equals the
+#: lock-step replay of its timing faults, at x32 it no longer does, and at x1e6 no state
+#: reached the observer at all.
+MAX_BUS_SPEED = 16.0
+
+
+def check_duration(value: float, flag: str = "--duration") -> float:
+    """``value`` if it is a number of simulated seconds from :data:`MIN_DURATION_S` (one step
+    ``T_s``) to :data:`agents.uav.scenario_file.MAX_DURATION_S` (an hour of flight).
+
+    Checked after parsing, not as an argparse type, so that the refusal is one line.
+
+    Parameters
+    ----------
+    value : float
+        The flag's value.
+    flag : str
+        The flag, for the message.
+
+    Returns
+    -------
+    float
+
+    Raises
+    ------
+    ValueError
+        One line naming ``flag`` and the range.
+    """
+    from agents.uav.scenario_file import MAX_DURATION_S
+
+    if not MIN_DURATION_S <= value <= MAX_DURATION_S:  # NaN fails too
+        raise ValueError(f"{flag}: expected simulated seconds from {MIN_DURATION_S:g} (one "
+                         f"step T_s = 1/14 s) to {MAX_DURATION_S:g} (an hour of flight, "
+                         f"longer than a battery lasts), got {value:g}")
+    return value
+
+
+def _indices(res: Any) -> tuple[dict[str, float | None], str | None]:
+    """The indices of report 4.6.3 and, if the run ends before ``indices_from``, ``None`` for
+    each with a note why (a sum over no sample is 0, which read as a perfect run)."""
+    from agents.uav.scenario import indices
+
+    sc = res.scenario
+    end = float(res.t[-1]) if len(res.t) else 0.0
+    if end < sc.indices_from:
+        note = (f"n/a: the indices are summed from indices_from = {sc.indices_from:g} s "
+                f"(report 4.6.3) and the run ends at {end:g} s")
+        return {"J_tt": None, "J_fpt": None, "J_u": None}, note
+    return indices(sc, res.t, res.positions, res.volts), None
+
+
 def run_report(res: Any) -> dict[str, Any]:
     """The JSON report of a run (lock-step or bus)."""
-    from agents.uav.scenario import indices, safety_report
+    from agents.uav.scenario import safety_report
 
     sc = res.scenario
     lin = [x for v in res.linear_times.values() for x in v]
     hyb = [x for v in res.planner_times.values() for x in v]
     lm, lx = _ms(lin)
     hm, hx = _ms(hyb)
+    ix, note = _indices(res)
     out: dict[str, Any] = {
         "status": "ok",
         "scenario": sc.name,
         "planner": res.planner,
         "duration_s": float(res.t[-1]) if len(res.t) else 0.0,
-        "indices": indices(sc, res.t, res.positions, res.volts),
+        "indices": ix,
+        **({"indices_note": note} if note else {}),
         **safety_report(sc, res.positions, spheres=res.planner == "potential"),
         "step_time_ms": {"linear_mean": lm, "linear_max": lx, "hybrid_mean": hm,
                          "hybrid_max": hx},
@@ -83,16 +139,22 @@ def _simulate(args: argparse.Namespace) -> int:
     if args.planner not in PLANNERS:
         raise ValueError(f"--planner: expected one of {list(PLANNERS)}")
     sc = load(args.scenario)
-    duration = sc.duration if args.duration is None else args.duration
-    if not (math.isfinite(duration) and duration > 0):
-        raise ValueError(f"--duration: must be positive, got {args.duration}")
+    duration = sc.duration if args.duration is None else check_duration(args.duration)
+    for flag, at in (("--stop", args.stop), ("--kill", args.kill)):
+        # A time at or after the end never takes effect: the run would silently have none.
+        if at is not None and not at[1] < duration:
+            raise ValueError(f"{flag}: the time {at[1]:g} s is not before the end of the run "
+                             f"({duration:g} s)")
     if args.bus:
+        from paracoord.commands.hier import check_bus_speed
         from paracoord.commands.uav_bus import run_bus
 
         if args.stop:
             raise ValueError("--stop applies to lock-step runs (a --bus run takes "
                              "--kill NAME@SECONDS)")
         speed = _BUS_SPEED if args.speed is None else args.speed
+        check_bus_speed(speed, duration, "--duration" if args.duration is not None
+                        else "the scenario's duration", fastest=MAX_BUS_SPEED)
         run = run_bus(sc, args.scenario, args.planner, duration=duration,
                       scale=1.0 / speed, kill=args.kill, compare=args.compare)
         from paracoord.commands.uav_bus import bus_step_times
@@ -112,6 +174,9 @@ def _simulate(args: argparse.Namespace) -> int:
         stop = {}
         if args.stop:
             name, at = args.stop
+            names = node_names(sc, args.planner)
+            if name not in names:
+                raise ValueError(f"--stop: no node named {name!r} (have {', '.join(names)})")
             stop = {name: at}
         bar = None
         try:
@@ -138,16 +203,49 @@ def _simulate(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(out))
     else:
-        ix = out["indices"]
-        t = out["step_time_ms"]
-        print(f"{sc.name} / {args.planner}: J_tt={ix['J_tt']:.6g} J_fpt={ix['J_fpt']:.6g} "
-              f"J_u={ix['J_u']:.6g}; collisions {out['collisions']}, min distance to "
-              f"obstacles {out['min_distance_obstacles']:.3f} m; linear MPC "
-              f"{t['linear_mean']:.3f} ms mean; planner {t['hybrid_mean']:.3f} ms mean; "
-              f"{out['speed_vs_real_time']:.1f}x real time")
+        print(summary_line(out, sc.name, args.planner))
         if "lockstep_compare" in out:
             print(compare_line(out))
     return EXIT_OK
+
+
+def node_names(sc: Any, planner: str) -> list[str]:
+    """Names of the nodes of a lock-step run (what ``--stop`` may name)."""
+    from agents.uav.nodes import planner_nodes
+
+    return ["sim", *[f"lmpc-{v}" for v in sc.names], *[n.name for n in planner_nodes(sc, planner)]]
+
+
+def _num(value: float | None, spec: str, unit: str = "") -> str:
+    """``value`` formatted, or ``n/a`` for a quantity the run did not produce."""
+    return "n/a" if value is None else f"{value:{spec}}{unit}"
+
+
+def summary_line(out: dict[str, Any], scenario: str, planner: str) -> str:
+    """The one-line text summary of a run report (``n/a`` for what the run did not measure).
+
+    Parameters
+    ----------
+    out : dict
+        :func:`run_report` of the run.
+    scenario, planner : str
+        Names for the line.
+
+    Returns
+    -------
+    str
+    """
+    ix = out["indices"]
+    t = out["step_time_ms"]
+    if "indices_note" in out:
+        head = f"indices {out['indices_note']}"
+    else:
+        head = f"J_tt={ix['J_tt']:.6g} J_fpt={ix['J_fpt']:.6g} J_u={ix['J_u']:.6g}"
+    return (f"{scenario} / {planner}: {head}; collisions {out['collisions']}, min distance to "
+            f"obstacles {_num(out['min_distance_obstacles'], '.3f', ' m')}; linear MPC "
+            f"{_num(t['linear_mean'], '.3f', ' ms')} mean; planner "
+            f"{_num(t['hybrid_mean'], '.3f', ' ms')} mean; "
+            f"{_num(out['speed_vs_real_time'], '.1f', 'x')} real time")
 
 
 def compare_line(out: dict[str, Any]) -> str:
@@ -176,11 +274,13 @@ def register(subparsers: Any) -> None:
                    "scenario JSON file (default formation)")
     s.add_argument("--planner", default="decentralized",
                    help="decentralized, centralized or potential (default decentralized)")
-    s.add_argument("--duration", type=float, help="simulated seconds (default the scenario's)")
+    s.add_argument("--duration", type=float,
+                   help="simulated seconds, 1/14 to 3600 (default the scenario's)")
     s.add_argument("--bus", action="store_true",
                    help="processes over Zenoh in wall time (router, plant, planners)")
     s.add_argument("--speed", type=positive_float, default=None,
-                   help="with --bus: simulated seconds per wall second (default 4)")
+                   help="with --bus: simulated seconds per wall second, at most "
+                        f"{MAX_BUS_SPEED:g} (default 4)")
     s.add_argument("--kill", metavar="NODE@SECONDS", type=node_at_time,
                    help="with --bus: SIGKILL a planner process at this simulated time")
     s.add_argument("--stop", metavar="NODE@SECONDS", type=node_at_time,
