@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from agents.uav.scenario import SCENARIOS, load
+from agents.uav.scenario_file import MAX_HORIZON, MAX_VEHICLES
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -72,8 +73,65 @@ def test_every_shipped_scenario_loads(name):
     assert sc.vehicles and sc.duration > 0
 
 
-@pytest.mark.parametrize(("name", "mutate", "words"), BAD,
-                         ids=[f"{n}-{'-'.join(w)[:40]}" for n, _m, w in BAD])
+def _cycle(doc: dict) -> None:
+    doc["vehicles"][1]["leader"] = "f2"
+    doc["vehicles"][2]["leader"] = "f1"
+
+
+def _many(doc: dict) -> None:
+    lead = doc["vehicles"][0]
+    doc["vehicles"] = [lead] + [
+        {"name": f"f{i}", "start": [-2.0 * i, -3.0 * i, 0.0], "leader": "leader",
+         "offset": [1.0, 1.0, 0.0]} for i in range(1, MAX_VEHICLES + 1)]
+
+
+# Scenarios that parse but make no sense (each was accepted and ran).
+SENSELESS = [
+    ("formation", _cycle, "cycle ('f1' -> 'f2' -> 'f1') and never reach 'leader'"),
+    ("formation", _set("vehicles.1.target", [1.0, 1.0, 1.0]), "only the first vehicle has a"),
+    ("single", _set("T_hyb", 84.0), "T_hyb (84 s) exceeds the duration (80 s)"),
+    ("single", _set("duration", 1e300), "duration (1e+300 s) exceeds 3600 s"),
+    ("single", _set("indices_from", 80.0), "indices_from (80 s) is not before the end"),
+    ("single", _set("hybrid.alpha", -0.5), "'hybrid.alpha'"),
+    ("single", _set("hybrid.alpha", 1e308), "'hybrid.alpha'"),
+    ("single", _set("hybrid.beta", 0.0), "'hybrid.beta'"),
+    ("formation", _set("potential.z_max", -100.0), "potential.z_max (-100) must lie above"),
+    ("single", _set("central", {"N_bin": 50}), "central.N_bin (50) exceeds the horizon"),
+    ("single", _set("hybrid.N", 10 ** 9), f"hybrid.N (1000000000) exceeds {MAX_HORIZON}"),
+    ("single", _set("hybrid.N", 10 ** 30), "hybrid.N (1" + "0" * 30 + ")"),
+    ("single", _set("central", {"N": 10 ** 9}), "central.N (1000000000) exceeds"),
+    ("single", _set("vehicles.0.name", "a/b*#"), "'vehicles.0.name': use letters, digits"),
+    ("formation", _many, f"'vehicles': List should have at most {MAX_VEHICLES} items"),
+]
+
+
+@pytest.mark.parametrize(("data", "needle"), [
+    (b"[" * 100000, "nests arrays or objects too deeply"),
+    (b"\xff\xfe{}", "not UTF-8 text (byte 0xff at offset 0)"),
+    (b'{"duration": ' + b"9" * 5000 + b"}", "an integer of more than 4300 digits"),
+    (b" " * (2 << 20), "is larger than 1048576 bytes"),
+])
+def test_an_unreadable_scenario_file_is_one_line(tmp_path, data, needle):
+    path = tmp_path / "bad.json"
+    path.write_bytes(data)
+    with pytest.raises(ValueError) as info:
+        load(str(path))
+    message = str(info.value)
+    assert message.startswith(f"scenario {str(path)!r} ") and needle in message, message
+    assert "\n" not in message
+
+
+@pytest.mark.skipif(not Path("/proc/self/mem").exists(), reason="needs Linux /proc")
+def test_a_scenario_file_that_cannot_be_read_is_one_line():
+    with pytest.raises(ValueError, match=r"cannot read scenario '/proc/self/mem'"):
+        load("/proc/self/mem")
+
+
+_ALL_BAD = BAD + [(name, mutate, (needle,)) for name, mutate, needle in SENSELESS]
+
+
+@pytest.mark.parametrize(("name", "mutate", "words"), _ALL_BAD,
+                         ids=[f"{n}-{'-'.join(w)[:40]}" for n, _m, w in _ALL_BAD])
 def test_a_bad_field_is_one_line_naming_it(tmp_path, name, mutate, words):
     doc = copy.deepcopy(_doc(name))
     mutate(doc)
