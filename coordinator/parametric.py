@@ -235,6 +235,8 @@ class ParametricCoordinator:
         self._farkas_direction: np.ndarray | None = None
         self._certified_size: float | None = None
         self._divergence = DivergenceWatch(self.settings.divergence_bound)
+        # The multipliers of the last Newton step: what a solve cut short has reached.
+        self._reached: np.ndarray | None = None
 
     # -- rounds ------------------------------------------------------------------------------
 
@@ -359,6 +361,7 @@ class ParametricCoordinator:
             # no kink of any agent's piece is the Newton step of the exact quadratic.
             last_full_newton = search.breakpoints == 0 and abs(t - 1.0) <= _NEWTON_STEP_TOL
             lam = lam + t * d
+            self._reached = lam
             self._last_step = t * d_norm
             full = t >= search.t_limit * (1 - 1e-12)
             self._radius = (s.radius_growth if full else 1.0) * max(self._last_step, 1e-300) \
@@ -467,6 +470,7 @@ class ParametricCoordinator:
         """
         start = time.perf_counter()
         counters = _Counters()
+        self._reached = None
         lam = np.zeros(self.model.k) if lam0 is None else np.asarray(lam0, dtype=float).copy()
         reports: dict[str, PrimalReport] = {}
         prox_rounds = resyncs = 0
@@ -521,9 +525,13 @@ class ParametricCoordinator:
         except _InfeasibleError as err:
             return self._finish("infeasible", lam, {}, counters, start, str(err))
         except _IterationLimitError as err:
-            return self._finish(
-                "max_iterations", lam, {}, counters, start,
+            # The round limit falls inside a Newton loop: its last iterate, not its start.
+            reached = lam if self._reached is None else self._reached
+            result = self._finish(
+                "max_iterations", reached, {}, counters, start,
                 str(err) or f"no exact optimum within {self.settings.max_iterations} rounds")
+            result.info["proximal_rounds"] = prox_rounds
+            return result
         result = self._finish("optimal", lam, reports, counters, start, "")
         result.info["proximal_rounds"] = prox_rounds
         result.info["resyncs"] = resyncs

@@ -327,3 +327,15 @@ def test_a_local_qp_piqp_cannot_solve_gets_its_proposal_from_clarabel(subsystems
     result = _solve(problem)
     assert reference.status == "optimal" and result.status == "optimal", result.message
     assert abs(result.objective - reference.objective) <= 1e-8 * (1 + abs(reference.objective))
+
+
+def test_a_solve_cut_short_returns_the_multipliers_it_reached():
+    # At the round limit the result carried the starting multipliers (zeros), not the
+    # last Newton iterate.
+    problem = random_problem(6, 15, 8, seed=3)
+    reference = oracle(problem)
+    result = solve_parametric(InProcessTransport(problem), problem.n,
+                              ParametricSettings(max_iterations=6))
+    assert result.status == "max_iterations", result.message
+    assert np.any(result.lam != 0.0)
+    assert np.linalg.norm(result.lam - reference.lam) < np.linalg.norm(reference.lam)
