@@ -339,3 +339,25 @@ def test_a_solve_cut_short_returns_the_multipliers_it_reached():
     assert result.status == "max_iterations", result.message
     assert np.any(result.lam != 0.0)
     assert np.linalg.norm(result.lam - reference.lam) < np.linalg.norm(reference.lam)
+
+
+@pytest.mark.parametrize(("kind", "subsystems", "size", "coupling", "seed", "stiff"),
+                         [("psd", 5, 3, 8, 132581, (1, 1)),
+                          ("zero_hessian", 4, 18, 2, 117415, (0, 0))])
+def test_one_stiff_variable_does_not_slow_every_flat_direction(kind, subsystems, size,
+                                                              coupling, seed, stiff):
+    # One Hessian entry times 1e6 in a singular agent: with the proximal weight scaled by
+    # the largest diagonal entry the flat directions moved by |slope| / 1e4 a round and
+    # the proximal rounds did not settle after 100 (-10.50 against -10.86 for the first).
+    problem = random_problem(subsystems, size, coupling, seed=seed, kind=kind)
+    i, j = stiff
+    H = as_dense(problem.subproblems[i].H).copy()
+    H[j, j] = H[j, j] * 1e6 if H[j, j] else 1e6
+    subs = list(problem.subproblems)
+    subs[i] = dataclasses.replace(subs[i], H=H)
+    problem = CoupledProblem(subs, problem.n)
+    reference = solve_centralized(problem, "clarabel", tol=1e-10)
+    result = _solve(problem)
+    assert reference.status == "optimal" and result.status == "optimal", result.message
+    assert abs(result.objective - reference.objective) <= 1e-7 * (1 + abs(reference.objective))
+    assert result.info["proximal_rounds"] <= 30

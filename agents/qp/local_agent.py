@@ -23,12 +23,13 @@ Positive semidefinite Hessians
 ------------------------------
 The dual method needs a unique local minimizer for every lambda. When ``H`` is
 singular the agent adds a proximal term ``eps/2 |x - x_c|^2`` with
-``eps = prox_eps * max(1, max|diag H|)`` and centre ``x_c`` (initially 0). Every
-piece is then exact for the regularized problem. The coordinator removes the
-regularization by proximal-point iterations: after each exact solve it calls
-:meth:`LocalAgent.recenter` (centre := solution, or further along a move that
-repeats) and solves again, warm started, until the centre stops moving; a fixed
-point is an exact minimizer of the original problem.
+``eps = prox_eps`` times the median nonzero ``|diag H|`` (:func:`_proximal_scale`)
+and centre ``x_c`` (initially 0). Every piece is then exact for the regularized
+problem. The coordinator removes the regularization by proximal-point
+iterations: after each exact solve it calls :meth:`LocalAgent.recenter` (centre
+:= solution, or further along a move that repeats) and solves again, warm
+started, until the centre stops moving; a fixed point is an exact minimizer of the
+original problem.
 """
 
 from __future__ import annotations
@@ -115,6 +116,27 @@ def _diagonal_scale(H: sp.spmatrix) -> float:
     return top if top > 0.0 else 1.0
 
 
+#: Smallest proximal scale relative to the largest diagonal entry (``H + eps I`` then has a
+#: condition number of at most 1e8 with the default ``prox_eps``).
+_MIN_PROXIMAL_SCALE = 1e-6
+
+
+def _proximal_scale(H: sp.spmatrix) -> float:
+    """The median of the nonzero ``|diag H|``, at least :data:`_MIN_PROXIMAL_SCALE` of the
+    largest (1 for a zero diagonal): the scale of the proximal weight.
+
+    Not the largest entry: one variable with a curvature of 1e6 beside entries of 1 made
+    the weight 1e4, the flat directions' moves of ``|slope| / eps`` a round tiny, and 216
+    of 300 such instances ran out of proximal rounds (5 of 300 with the median; on 600
+    PSD and zero-Hessian instances at most 15 rounds instead of 22).
+    """
+    diagonal = np.abs(H.diagonal()) if H.shape[0] else np.zeros(0)
+    nonzero = diagonal[diagonal > 0.0]
+    if nonzero.size == 0:
+        return 1.0
+    return max(float(np.median(nonzero)), _MIN_PROXIMAL_SCALE * float(np.max(nonzero)))
+
+
 def _is_positive_definite(H: sp.spmatrix, pd_tol: float) -> bool:
     return is_positive_definite(H, pd_tol * _diagonal_scale(H))
 
@@ -150,7 +172,7 @@ class LocalAgent:
         self._f = np.asarray(subproblem.f, dtype=float)
         self._M = as_csr(subproblem.M)[self.rows]
         self.regularized = not _is_positive_definite(H, self.settings.pd_tol)
-        self._eps = self.settings.prox_eps * _diagonal_scale(H) if self.regularized else 0.0
+        self._eps = self.settings.prox_eps * _proximal_scale(H) if self.regularized else 0.0
         self._Hreg = sp.csr_matrix(H + self._eps * sp.identity(n, format="csr"))
         self._qp = LocalQP(self._Hreg, self._M, subproblem.Aeq, subproblem.beq, subproblem.A,
                            subproblem.b, subproblem.lb, subproblem.ub)
