@@ -163,3 +163,35 @@ def print_usage(parser: argparse.ArgumentParser) -> int:
     """Help of ``parser`` on stderr; the usage exit code."""
     parser.print_help(sys.stderr)
     return EXIT_USAGE
+
+
+def check_bus_speed(speed: float, duration: float, option: str,
+                    fastest: float) -> None:
+    """Refuse a ``--speed`` the processes cannot keep up with, or one whose run would last
+    longer than :data:`MAX_SECONDS` (a week) of wall time.
+
+    Parameters
+    ----------
+    speed : float
+        Simulated seconds per wall second.
+    duration : float
+        Simulated seconds of the run.
+    option : str
+        The option that set ``duration``, for the message.
+    fastest : float
+        The largest speed that was measured to work.
+
+    Raises
+    ------
+    ValueError
+        One line naming ``--speed`` (exit 2 under :func:`guarded`).
+    """
+    if speed > fastest:
+        raise ValueError(f"--speed: at most {fastest:g} (faster, the node processes fall "
+                         "behind and the bus run no longer matches its lock-step replay), got "
+                         f"{speed:g}")
+    wall = duration / speed
+    if wall > MAX_SECONDS:
+        raise ValueError(f"--speed: x{speed:g} makes the {duration:g} s run ({option}) last "
+                         f"{wall:.3g} s of wall time, more than a week ({MAX_SECONDS:g} s); "
+                         f"give at least {duration / MAX_SECONDS:.3g}")

@@ -27,7 +27,7 @@ import numpy as np
 from agents.hierarchical.limits import MAX_RATIO
 from paracoord.cli_args import (
     EXIT_OK,
-    MAX_SECONDS,
+    check_bus_speed,
     guarded,
     node_at_time,
     output_file,
@@ -444,7 +444,8 @@ def _simulate_bus(args: argparse.Namespace, controllers: list[str], setup: Any,
         raise UsageError("--bus: give exactly one controller")
     speed = _BUS_SPEED if args.speed is None else args.speed
     t_end = setup.scenario.t_end if args.t_end is None else args.t_end
-    check_bus_speed(speed, t_end, "--t-end" if args.t_end is not None else "the scenario's")
+    check_bus_speed(speed, t_end, "--t-end" if args.t_end is not None else "the scenario's",
+                    fastest=MAX_BUS_SPEED)
     if args.kill and not args.kill[1] < t_end:
         raise UsageError(f"--kill: the time {args.kill[1]:g} s is not before the end of the "
                          f"run ({t_end:g} s, --t-end)")
@@ -484,38 +485,6 @@ def _simulate_bus(args: argparse.Namespace, controllers: list[str], setup: Any,
               f"{sum(rep['timing_faults'].values())} timing faults: {rq['equal']} "
               f"({rq['steps_compared']} steps, max |dx| = {rq['max_abs_state_diff']:.3g})")
     return EXIT_OK
-
-
-def check_bus_speed(speed: float, duration: float, option: str,
-                    fastest: float = MAX_BUS_SPEED) -> None:
-    """Refuse a ``--speed`` the processes cannot keep up with, or one whose run would last
-    longer than :data:`paracoord.cli_args.MAX_SECONDS` (a week) of wall time.
-
-    Parameters
-    ----------
-    speed : float
-        Simulated seconds per wall second.
-    duration : float
-        Simulated seconds of the run.
-    option : str
-        The option that set ``duration``, for the message.
-    fastest : float
-        The largest speed that was measured to work.
-
-    Raises
-    ------
-    UsageError
-        One line naming ``--speed``.
-    """
-    if speed > fastest:
-        raise UsageError(f"--speed: at most {fastest:g} (faster, the node processes fall "
-                         "behind and the bus run no longer matches its lock-step replay), got "
-                         f"{speed:g}")
-    wall = duration / speed
-    if wall > MAX_SECONDS:
-        raise UsageError(f"--speed: x{speed:g} makes the {duration:g} s run ({option}) last "
-                         f"{wall:.3g} s of wall time, more than a week ({MAX_SECONDS:g} s); "
-                         f"give at least {duration / MAX_SECONDS:.3g}")
 
 
 def _run_json(controller: str, res: Any, setup: Any) -> dict[str, Any]:

@@ -19,6 +19,7 @@ import numpy as np
 
 from paracoord.cli_args import (
     EXIT_OK,
+    check_bus_speed,
     guarded,
     node_at_time,
     positive_float,
@@ -146,7 +147,6 @@ def _simulate(args: argparse.Namespace) -> int:
             raise ValueError(f"{flag}: the time {at[1]:g} s is not before the end of the run "
                              f"({duration:g} s)")
     if args.bus:
-        from paracoord.commands.hier import check_bus_speed
         from paracoord.commands.uav_bus import run_bus
 
         if args.stop:
