@@ -12,10 +12,12 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from agents.qp.errors import AgentError
+from coordinator.result import SolveResult
 from coordinator.transport import AgentTransport
 
 _MARGIN = 1e-9
@@ -44,6 +46,28 @@ class FarkasCertificate:
         return ("the coupling constraints cannot be met: for the direction y in "
                 f"info['farkas_direction'], sum_i min y'M_i x_i = {self.support_sum:.6g} > "
                 f"y'n = {self.target:.6g}")
+
+    def result(self, method: str, lam: np.ndarray, rounds: int, solve_time_s: float,
+               info: dict[str, Any] | None = None) -> SolveResult:
+        """The ``infeasible`` result of a baseline (one round per agent answer set).
+
+        Parameters
+        ----------
+        method : str
+            The method's name.
+        lam : (k,) ndarray
+            The multipliers the ascent reached.
+        rounds : int
+            Coordination rounds, the certificate's included.
+        solve_time_s : float
+            Time of the whole solve.
+        info : dict, optional
+            More of the method's details; ``farkas_direction`` is added.
+        """
+        return SolveResult(method=method, status="infeasible", message=self.message(), lam=lam,
+                           iterations=rounds, effective_iterations=float(rounds),
+                           solve_time_s=solve_time_s,
+                           info={**(info or {}), "farkas_direction": self.direction})
 
 
 def farkas_certificate(transport: AgentTransport, n: np.ndarray,

@@ -162,11 +162,8 @@ def solve_admm(
             else certify_stalled_ascent(transport, n, (total, lam))
         rounds += spent
     if certificate is not None:
-        return SolveResult(
-            method="admm", status="infeasible", message=certificate.message(), lam=lam,
-            iterations=rounds, effective_iterations=float(rounds),
-            solve_time_s=time.perf_counter() - start,
-            info={"rho": rho, "farkas_direction": certificate.direction})
+        return certificate.result("admm", lam, rounds, time.perf_counter() - start,
+                                  {"rho": rho})
     if failure is not None:
         return SolveResult(
             method="admm", status="infeasible" if failure.kind == "infeasible" else "error",

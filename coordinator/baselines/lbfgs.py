@@ -183,11 +183,7 @@ def _certified(transport: AgentTransport, n: np.ndarray, state: dict,
     state["rounds"] += rounds
     if certificate is None:
         return None
-    return SolveResult(
-        method="lbfgs", status="infeasible", message=certificate.message(), lam=lam,
-        iterations=state["rounds"], effective_iterations=float(state["rounds"]),
-        solve_time_s=time.perf_counter() - start,
-        info={"farkas_direction": certificate.direction})
+    return certificate.result("lbfgs", lam, state["rounds"], time.perf_counter() - start)
 
 
 def _run_lbfgs(negative_dual: Callable[[np.ndarray], tuple[float, np.ndarray]],
