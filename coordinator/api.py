@@ -55,8 +55,9 @@ def solve(
     workers : int
         Agent processes for the distributed methods (1: agents in this process).
     tol : float
-        Coupling-residual tolerance (scaled by ``1 + max|n|``) of the iterative
-        baselines; the parametric method is exact and ignores it.
+        Coupling-residual tolerance of the iterative baselines, each row against its
+        scale ``1 + |n_j| + sum_i |(M_i x_i)_j|``; the parametric method is exact
+        and ignores it.
     solver : str
         Centralized solver: ``piqp``, ``proxsuite`` or ``clarabel``.
     max_iterations : int, optional

@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 from scipy.optimize import linprog
 
 from coordinator.baselines.admm import AdmmSettings, solve_admm
@@ -117,6 +118,32 @@ def test_admm_is_optimal_only_when_right_with_a_coupling_scaled_by_1e3(kind, see
         assert abs(own - reference.objective) <= 1e-4 * (1 + abs(reference.objective)), own
     else:
         assert result.status == "max_iterations", result.message
+
+
+@pytest.mark.parametrize(("solver", "kind", "subsystems", "size", "seed", "spread"),
+                         [(solve_lbfgs, "zero_hessian", 5, 12, 122162, 3.0),
+                          (solve_lbfgs, "psd", 4, 10, 13, 1.5),
+                          (solve_admm, "weakly_active", 4, 10, 2, 1.5)])
+def test_baselines_stop_on_every_coupling_row_in_its_own_scale(solver, kind, subsystems, size,
+                                                               seed, spread):
+    # Rows scaled by 10**U(-spread, spread): against tol (1 + max|n|) the row of scale 8.8e-3
+    # stopped L-BFGS "optimal" with a residual of 0.057 in its own units, 0.14 % below the
+    # optimum; ADMM stopped with 1.7e-4 in a row's units, 2.2e-5 off. With the rows' own
+    # scales L-BFGS-B's line search stalls at the psd dual's kinks (seed 13: 1.7e-6 against
+    # 1e-6 on the row of scale 0.054) unless it restarts from its best multipliers.
+    base = random_problem(subsystems, size, 5, seed=seed, kind=kind)
+    factors = 10.0 ** np.random.default_rng(seed).uniform(-spread, spread, base.n_coupling)
+    problem = CoupledProblem(
+        [dataclasses.replace(s, M=sp.diags(factors) @ sp.csr_matrix(s.M))
+         for s in base.subproblems], base.n * factors)
+    reference = oracle(problem)
+    with InProcessTransport(problem) as transport:
+        result = solver(transport, problem.n)
+    assert result.status == "optimal", result.message
+    in_own_units = np.abs(problem.coupling_residual(result.x)) / factors
+    assert np.max(in_own_units) <= 1e-4, in_own_units
+    own = problem.objective(result.x)
+    assert abs(own - reference.objective) <= 1e-5 * (1 + abs(reference.objective)), own
 
 
 @pytest.mark.parametrize(("kind", "subsystems", "size", "coupling", "seed"),

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agents.qp.errors import AgentError
+from coordinator.baselines.coupling_test import row_scales, scaled_violation
 from coordinator.baselines.proximal import recentre, unsettled_message
 from coordinator.infeasibility import StallWatch, certify_stalled_ascent
 from coordinator.result import SolveResult
@@ -33,8 +34,10 @@ class AdmmSettings:
     Attributes
     ----------
     tol : float
-        Stop when the coupling and primal residuals are below ``tol * (1 + max|n|)`` and
-        the dual residual (in the multipliers' units) below ``tol * (1 + max|lambda|)``.
+        Stop when the coupling and primal residuals of every coupling row are below
+        ``tol`` times the row's scale ``1 + |n_j| + sum_i |(M_i x_i)_j|``
+        (:mod:`coordinator.baselines.coupling_test`) and the dual residual (in the
+        multipliers' units) below ``tol * (1 + max|lambda|)``.
     max_iterations : int
         Maximum rounds.
     rho : float
@@ -83,7 +86,6 @@ def solve_admm(
     for name in names:
         counts[rows[name]] += 1
     counts = np.maximum(counts, 1)
-    tol_abs = s.tol * (1.0 + float(np.max(np.abs(n), initial=0.0)))
     rho = s.rho
     z = {name: np.zeros(rows[name].size) for name in names}
     u = {name: np.zeros(rows[name].size) for name in names}
@@ -108,12 +110,14 @@ def solve_admm(
                 v[nm] = p.gradient + u[nm]
                 total[rows[nm]] += p.gradient
             coupling = float(np.max(np.abs(total), initial=0.0))
+            scale = row_scales(n, rows, {nm: p.gradient for nm, p in points.items()})
+            coupling_violation = scaled_violation(total, scale)
             objective = float(sum(p.value for p in points.values()))
             v_total = -n.copy()
             for nm in names:
                 v_total[rows[nm]] += v[nm]
             correction = v_total / counts
-            primal_res = 0.0
+            primal_res = primal_violation = 0.0
             dual_res = 0.0
             for nm in names:
                 z_new = v[nm] - correction[rows[nm]]
@@ -121,18 +125,21 @@ def solve_admm(
                 z[nm] = z_new
                 r = points[nm].gradient - z_new
                 primal_res = max(primal_res, float(np.max(np.abs(r), initial=0.0)))
+                primal_violation = max(primal_violation, scaled_violation(r, scale[rows[nm]]))
                 u[nm] = u[nm] + r
             lam = _multipliers(u, rho, rows, n.shape[0])
-            if coupling > tol_abs and stall.due(coupling, lam):
+            if coupling_violation > s.tol and stall.due(coupling, lam):
                 certificate, spent = certify_stalled_ascent(transport, n, (total, lam))
                 support_rounds += spent
                 if certificate is not None:
                     break
             # The dual residual is in the multipliers' units (rho times a change of z): its
-            # test follows their size, as the coupling's follows n (against tol_abs, a
-            # coupling scaled by 1e3 loosened it a millionfold: 'optimal' 25 % off).
+            # test follows their size, as each coupling row's follows the row's scale
+            # (against tol (1 + max|n|), a coupling scaled by 1e3 loosened it a
+            # millionfold: 'optimal' 25 % off).
             dual_tol = s.tol * (1.0 + float(np.max(np.abs(lam), initial=0.0)))
-            if coupling <= tol_abs and primal_res <= tol_abs and dual_res <= dual_tol:
+            if coupling_violation <= s.tol and primal_violation <= s.tol \
+                    and dual_res <= dual_tol:
                 if recentre(transport, xs.values(), s.tol):
                     converged = True
                     break

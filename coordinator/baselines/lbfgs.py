@@ -3,9 +3,9 @@
 Every evaluation of the dual is one coordination round in which all agents
 solve their local QP at the current prices and return value and gradient
 (:meth:`agents.qp.local_agent.LocalAgent.point`). The coordinator maximizes the
-concave dual with scipy's L-BFGS-B (unconstrained), stopping when the
-coupling residual is below ``tol`` or when a caller-given primal criterion
-holds (the report stops water-network runs at a maximum flow error of
+concave dual with scipy's L-BFGS-B (unconstrained), stopping when every
+coupling row's residual is below ``tol`` times the row's scale or when a
+caller-given primal criterion holds (the report stops water-network runs at a maximum flow error of
 0.01 m3/h against the centralized solution).
 """
 
@@ -20,6 +20,7 @@ import scipy.optimize as so
 
 from agents.qp.errors import AgentError
 from agents.qp.piece import DualPoint
+from coordinator.baselines.coupling_test import row_scales, scaled_violation
 from coordinator.baselines.proximal import recentre, unsettled_message
 from coordinator.infeasibility import DivergenceWatch, certify_stalled_ascent
 from coordinator.result import SolveResult
@@ -35,7 +36,9 @@ class LbfgsSettings:
     Attributes
     ----------
     tol : float
-        Stop when ``max |sum_i M_i x_i - n| <= tol * (1 + max|n|)``.
+        Stop when every coupling row's residual ``|sum_i (M_i x_i)_j - n_j|`` is at
+        most ``tol`` times its scale ``1 + |n_j| + sum_i |(M_i x_i)_j|``
+        (:mod:`coordinator.baselines.coupling_test`).
     max_iterations : int
         Maximum coordination rounds (dual evaluations).
     memory : int
@@ -45,12 +48,17 @@ class LbfgsSettings:
         (:mod:`coordinator.baselines.proximal`): the run is restarted from its
         multipliers after each move of the centres, until no centre moves by more
         than ``tol`` (relative to ``1 + max|x|``), at most ``max_prox_rounds`` times.
+    max_restarts : int
+        Restarts from the best multipliers, with an empty memory, when L-BFGS-B
+        stops on its own short of the tolerance (its line search stalls at the
+        dual's kinks), for as long as each restart lowers the worst row's residual.
     """
 
     tol: float = 1e-6
     max_iterations: int = 5000
     memory: int = 20
     max_prox_rounds: int = 100
+    max_restarts: int = 10
 
 
 class _StopError(Exception):
@@ -89,8 +97,8 @@ def solve_lbfgs(
     n = np.asarray(n, dtype=float)
     names = transport.names
     rows = transport.rows
-    tol_abs = s.tol * (1.0 + float(np.max(np.abs(n), initial=0.0)))
-    state: dict = {"rounds": 0, "points": None, "lam": np.zeros_like(n), "residual": np.inf}
+    state: dict = {"rounds": 0, "points": None, "lam": np.zeros_like(n), "residual": np.inf,
+                   "violation": np.inf}
     start = time.perf_counter()
     divergence = DivergenceWatch()
 
@@ -107,17 +115,20 @@ def solve_lbfgs(
             value += p.value
             grad[rows[name]] += p.gradient
         residual = float(np.max(np.abs(grad), initial=0.0))
+        violation = scaled_violation(
+            grad, row_scales(n, rows, {name: p.gradient for name, p in points.items()}))
         state["last"] = (lam.copy(), grad)
         if divergence.due(lam):
             certified = _certified(transport, n, state, start)
             if certified is not None:
                 state["certified"] = certified
                 raise _StopError
-        if residual < state["residual"] or primal_stop is not None:
-            state.update(points=points, lam=lam.copy(), residual=residual)
+        if violation < state["violation"] or primal_stop is not None:
+            state.update(points=points, lam=lam.copy(), residual=residual, violation=violation)
         xs = [points[name].x for name in names]
-        if residual <= tol_abs or (primal_stop is not None and primal_stop(xs)):
-            state.update(points=points, lam=lam.copy(), residual=residual, converged=True)
+        if violation <= s.tol or (primal_stop is not None and primal_stop(xs)):
+            state.update(points=points, lam=lam.copy(), residual=residual, violation=violation,
+                         converged=True)
             raise _StopError
         return -value, -grad
 
@@ -125,7 +136,7 @@ def solve_lbfgs(
     message = ""
     try:
         for prox_round in range(s.max_prox_rounds + 1):
-            message = _run_lbfgs(negative_dual, x0, s)
+            message = _run_with_restarts(negative_dual, x0, s, state)
             if not state.get("converged", False):
                 break
             if recentre(transport, (p.x for p in state["points"].values()), s.tol):
@@ -136,7 +147,7 @@ def solve_lbfgs(
                 break
             # The solutions of the re-centred problem: the last round's are stale.
             x0 = state["lam"].copy()
-            state.update(converged=False, residual=np.inf)
+            state.update(converged=False, residual=np.inf, violation=np.inf)
     except AgentError as err:
         status = "infeasible" if err.kind == "infeasible" else "error"
         certified = _certified(transport, n, state, start) if err.kind == "solver" else None
@@ -206,6 +217,20 @@ def _run_lbfgs(negative_dual: Callable[[np.ndarray], tuple[float, np.ndarray]],
     except _StopError:
         return ""
     return f"L-BFGS-B stopped: {res.message}"
+
+
+def _run_with_restarts(negative_dual: Callable[[np.ndarray], tuple[float, np.ndarray]],
+                       x0: np.ndarray, s: LbfgsSettings, state: dict) -> str:
+    """L-BFGS-B from ``x0``, restarted from the best multipliers while that helps."""
+    message = _run_lbfgs(negative_dual, x0, s)
+    for _ in range(s.max_restarts):
+        if not message:
+            break
+        before = state["violation"]
+        message = _run_lbfgs(negative_dual, state["lam"].copy(), s)
+        if state["violation"] >= before:
+            break
+    return message
 
 
 def _local_objective(lam: np.ndarray, point: DualPoint) -> float:
