@@ -116,6 +116,13 @@ class ParametricSettings:
         damped step crawls there: on EPANET Net6 (24 h) three such rows kept the
         residual at 2.4e3 for 500 full steps, each moving them by 0.07, and a
         combination of curved rows did the same at 5e2.
+    undamped_after_kinks : int
+        After a full Newton step (``t = 1``) that crossed at most this many kinks,
+        the next direction's curved rows get only ``hessian_reg``, not the damping
+        that follows the residual (the flat rows keep theirs); -1: never. On 150
+        random instances of every family 1,510 rounds instead of 1,667 (3; 1,559
+        with 0), one round fewer in each of ``paracoord bench random``'s sizes, the
+        same rounds on the Barcelona-size closed loops.
     """
 
     max_iterations: int = 500
@@ -138,6 +145,7 @@ class ParametricSettings:
     flat_damping: float = 0.0
     damping_shrink: float = 4.0
     max_damping_shrink: float = 1e4
+    undamped_after_kinks: int = 3
 
     def __post_init__(self) -> None:
         if self.max_trace_changes < 0 or self.max_trace_growth < 1:
@@ -232,6 +240,7 @@ class ParametricCoordinator:
         self._radius: float | None = None
         self._last_step = 0.0
         self._shrink = 1.0
+        self._last_kinks: int | None = None
         self._farkas_direction: np.ndarray | None = None
         self._certified_size: float | None = None
         self._divergence = DivergenceWatch(self.settings.divergence_bound)
@@ -303,9 +312,23 @@ class ParametricCoordinator:
                 t0 = time.perf_counter()
             neg_hess = model.negative_hessian()
             reg = min(s.max_hessian_reg, max(s.hessian_reg, residual / scale))
-            d = newton_direction(neg_hess, grad, max(s.hessian_reg, reg / self._shrink),
-                                 (s.flat_damping or reg) / self._shrink,
-                                 model.diagonal_positions)
+            # After a full Newton step across at most a few kinks the pieces' quadratic
+            # model held along nearly all of it: the damping of the curved rows, which
+            # follows the residual, would only cost a last polishing step.
+            undamped = self._last_kinks is not None \
+                and self._last_kinks <= s.undamped_after_kinks
+            flat = (s.flat_damping or reg) / self._shrink
+            d = newton_direction(neg_hess, grad,
+                                 s.hessian_reg if undamped else max(s.hessian_reg,
+                                                                    reg / self._shrink),
+                                 flat, model.diagonal_positions)
+            if undamped and float(np.max(np.abs(d), initial=0.0)) > 1000 * self._last_step:
+                # Near the optimum Newton's steps shrink; a longer one says the curvature
+                # is nearly singular (Hessians 1e-6 times the rows: it shot 1e8 times too
+                # far, and the damped steps after it alternated across one kink).
+                undamped = False
+                d = newton_direction(neg_hess, grad, max(s.hessian_reg, reg / self._shrink),
+                                     flat, model.diagonal_positions)
             diag = neg_hess.diagonal() if sp.issparse(neg_hess) else np.diag(neg_hess)
             counters.trace[-1]["flat_rows"] = int(np.count_nonzero(flat_rows(diag)))
             if not float(grad @ d) > 0.0:
@@ -359,7 +382,13 @@ class ParametricCoordinator:
             # Near the optimum the slope along the ray is at rounding level, so the exact
             # line search puts t within rounding of 1 rather than at 1: a step that crossed
             # no kink of any agent's piece is the Newton step of the exact quadratic.
-            last_full_newton = search.breakpoints == 0 and abs(t - 1.0) <= _NEWTON_STEP_TOL
+            at_full_step = abs(t - 1.0) <= _NEWTON_STEP_TOL
+            last_full_newton = search.breakpoints == 0 and at_full_step
+            # At a full step every trace reaches t = 1: its kinks are those the step crossed.
+            # Kept into the next proximal round, whose first step starts where this one
+            # ended, near the re-centred optimum (1,510 rounds on the 150 instances of the
+            # settings' note; 1,552 when every proximal round starts damped).
+            self._last_kinks = search.breakpoints if at_full_step else None
             lam = lam + t * d
             self._reached = lam
             self._last_step = t * d_norm
@@ -389,7 +418,7 @@ class ParametricCoordinator:
         t0 = time.perf_counter()
         s = self.settings
         rows = self.model.rows
-        kinks = {name: int(np.count_nonzero(np.diff(traces[name].t) > 0)) for name in self.names}
+        kinks = {name: traces[name].kinks() for name in self.names}
         if any(kinks[name] >= budget for name in self.names
                if traces[name].t_reached <= t_limit):
             counters.coordinator_time_s += time.perf_counter() - t0

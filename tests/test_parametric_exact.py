@@ -166,6 +166,22 @@ def test_rays_traced_lazily_take_the_same_newton_steps(kind, seed):
     np.testing.assert_allclose(lazy.lam, whole.lam, atol=1e-9 * (1 + np.abs(whole.lam).max()))
 
 
+@pytest.mark.parametrize("subsystems", [10, 50])
+def test_a_full_step_across_few_kinks_is_followed_by_an_undamped_one(subsystems):
+    # The damping that follows the residual left the step after a full one across no or
+    # few kinks short of the optimum by a factor of 1e-3 or so: one more round to polish.
+    problem = random_problem(subsystems, 20, subsystems, seed=1)
+    reference = oracle(problem)
+    results = {}
+    for after in (3, -1):
+        with InProcessTransport(problem) as transport:
+            results[after] = solve_parametric(transport, problem.n,
+                                              ParametricSettings(undamped_after_kinks=after))
+        assert_matches(results[after], reference, compare_x=True)
+    assert results[3].iterations < results[-1].iterations
+    assert results[3].info["termination"] == "exact_newton_step"
+
+
 @pytest.mark.parametrize("seed", [0, 3])
 def test_the_trace_counts_the_coupling_rows_without_curvature(seed):
     # Far from the optimum many coupled variables sit at bounds: their rows of the summed

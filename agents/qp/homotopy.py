@@ -37,6 +37,7 @@ import numpy as np
 
 from agents.qp.kkt import ActiveSetFactor, kink_kernels
 from agents.qp.local_qp import LocalQP, SingularActiveSetError
+from agents.qp.piece import KINK_STEP
 
 __all__ = ["ActiveSetState", "FixedBounds", "HomotopyError", "PathSegment", "follow",
            "warm_start_data"]
@@ -165,8 +166,9 @@ def follow(
     record : bool
         Record the segments (coupling images, values, rank-one Hessian changes).
     max_changes : int, optional
-        Stop after this many kinks (changes at distinct ``t``; degenerate changes at the
-        same ``t`` count once), the returned ``t`` tells where.
+        Stop after this many kinks (changes at distinct ``t``, more than
+        :data:`agents.qp.piece.KINK_STEP` apart; degenerate changes at the same ``t``
+        count once), the returned ``t`` tells where.
     stop_slope : float, optional
         Stop at the first change where ``dg' x(t) + stop_slope < 0``. For a ray in
         lambda (``dg = M' d``) ``dg' x`` is the local dual's slope; with
@@ -254,7 +256,7 @@ def follow(
                 segments[-1].t1 = t_end
             return ActiveSetState(kkt, x, mu), segments, t_end, changes
         stalls = stalls + 1 if step <= 0.0 else 0
-        kinks += step > 0.0
+        kinks += step > KINK_STEP
         if stalls > max_stalls:
             raise HomotopyError(f"no progress after {stalls} degenerate steps at t={t:.6g}")
         t = t + step

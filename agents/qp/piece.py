@@ -52,6 +52,12 @@ class DualPiece:
     regularized: bool = False
 
 
+#: Steps along a ray (in its parameter ``t``, the Newton step at 1) at most this long are
+#: degenerate changes at one point, not kinks: a change at ``t = 1.7e-15`` counted as a kink
+#: by rounding cut one ray at its kink limit where the same ray traced lazily went on.
+KINK_STEP = 1e-12
+
+
 @dataclass(frozen=True)
 class DualTrace:
     """The local dual along a ray ``lam + t d``, ``t`` in ``[0, t_reached]``: a 1-D piecewise
@@ -141,6 +147,10 @@ class DualTrace:
         t = min(t, self.t_reached)
         j = self.segment_at(t)
         return float(self.coupling[j] @ d + (t - self.t[j]) * (self.rate[j] @ d))
+
+    def kinks(self) -> int:
+        """Kinks crossed: segment starts more than :data:`KINK_STEP` after the last one."""
+        return int(np.count_nonzero(np.diff(self.t) > KINK_STEP))
 
 
 @dataclass(frozen=True)
