@@ -43,6 +43,7 @@ def solve(
     lam0: np.ndarray | None = None,
     progress: Callable[[dict[str, Any]], None] | None = None,
     validate: bool = True,
+    cold_start: str = "none",
 ) -> SolveResult:
     """Validate ``problem`` and solve it with ``method``.
 
@@ -68,6 +69,9 @@ def solve(
         Per-round progress callback (parametric).
     validate : bool
         Check the problem first (raises :class:`protocol.validation.ProblemError`).
+    cold_start : {"none", "interior_point"}
+        Start of the parametric method without ``lam0``
+        (:class:`coordinator.parametric.ParametricSettings`).
 
     Returns
     -------
@@ -88,7 +92,8 @@ def solve(
     with make_transport(problem, workers) as transport:
         if method == "parametric":
             return solve_parametric(
-                transport, problem.n, ParametricSettings(**limit), lam0=lam0, progress=progress
+                transport, problem.n, ParametricSettings(cold_start=cold_start, **limit),
+                lam0=lam0, progress=progress
             )
         if method == "lbfgs":
             return solve_lbfgs(transport, problem.n, LbfgsSettings(tol=tol, **limit), lam0=lam0)

@@ -26,7 +26,13 @@ import numpy as np
 
 from agents.qp.errors import AgentError
 from agents.qp.local_agent import AgentSettings
-from agents.qp.wire import piece_from_msg, point_from_msg, primal_from_msg, trace_from_msg
+from agents.qp.wire import (
+    block_from_msg,
+    piece_from_msg,
+    point_from_msg,
+    primal_from_msg,
+    trace_from_msg,
+)
 from coordinator.reply_check import ReplyMismatchError, check_answer
 from coordinator.transport import AGENT_METHODS, AgentTransport
 from protocol import keys
@@ -50,6 +56,7 @@ from protocol.messages import (
     AssignReply,
     AssignRequest,
     ErrorReply,
+    InteriorReply,
     Message,
     PieceReply,
     PointReply,
@@ -93,6 +100,7 @@ _REPLY_TYPES: dict[str, type[Message]] = {
     "recenter": RecenterReply,
     "support": ValueReply,
     "ray": ValueReply,
+    "interior": InteriorReply,
 }
 
 
@@ -397,6 +405,11 @@ class BusTransport(AgentTransport):
         elif method in ("point", "support", "ray"):
             (lam,) = args
             fields["lam"] = np.asarray(lam, dtype=float)
+        elif method == "interior":
+            lam, direction, mu = args
+            fields["lam"] = np.asarray(lam, dtype=float)
+            fields["direction"] = None if direction is None else np.asarray(direction, dtype=float)
+            fields["mu"] = float(mu)
         elif method == "augmented":
             target, rho = args
             fields["target"] = np.asarray(target, dtype=float)
@@ -503,6 +516,8 @@ def _answer(reply: Message) -> Any:
         return primal_from_msg(reply.report)
     if isinstance(reply, ValueReply):
         return float(reply.value)
+    if isinstance(reply, InteriorReply):
+        return block_from_msg(reply.block)
     assert isinstance(reply, RecenterReply)
     return float(reply.step)
 

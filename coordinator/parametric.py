@@ -31,6 +31,7 @@ from agents.qp.errors import AgentError
 from agents.qp.piece import DualPiece, DualTrace, PrimalReport
 from coordinator.dual_model import DualModel, flat_rows, newton_direction
 from coordinator.infeasibility import DivergenceWatch, farkas_certificate
+from coordinator.interior_start import InteriorStart, interior_point_start
 from coordinator.result import SolveResult
 from coordinator.transport import AgentTransport
 
@@ -123,6 +124,21 @@ class ParametricSettings:
         random instances of every family 1,510 rounds instead of 1,667 (3; 1,559
         with 0), one round fewer in each of ``paracoord bench random``'s sizes, the
         same rounds on the Barcelona-size closed loops.
+    cold_start : {"none", "interior_point"}
+        ``"interior_point"``: without a warm start, first run the distributed
+        interior-point method of :mod:`coordinator.interior_start` and start the exact
+        Newton steps from the multipliers it reaches (from zeros when it does not
+        converge). ``"none"`` (the default): start them at zeros. Path following
+        crosses no kinks, so it pays where the exact steps cross many: on the cold
+        Barcelona-size 24 h MPC QP (nearly linear costs, 735 variables per agent) 27-31
+        rounds instead of 116 at the same time in process; on random QPs of 200
+        variables per agent (few kinks) 19 rounds instead of 11.
+    interior_max_rounds : int
+        Rounds of the interior-point start at most.
+    interior_tol : float
+        Its relative tolerance (coupling and local residuals, complementarity gap).
+    interior_centring : float
+        Its centring parameter (each step aims at this times the mean complementarity).
     """
 
     max_iterations: int = 500
@@ -146,11 +162,18 @@ class ParametricSettings:
     damping_shrink: float = 4.0
     max_damping_shrink: float = 1e4
     undamped_after_kinks: int = 3
+    cold_start: str = "none"
+    interior_max_rounds: int = 60
+    interior_tol: float = 1e-7
+    interior_centring: float = 0.1
 
     def __post_init__(self) -> None:
         if self.max_trace_changes < 0 or self.max_trace_growth < 1:
             raise ValueError("max_trace_changes must be >= 0 and max_trace_growth >= 1, got "
                              f"{self.max_trace_changes} and {self.max_trace_growth}")
+        if self.cold_start not in ("none", "interior_point"):
+            raise ValueError(f"cold_start must be 'none' or 'interior_point', got "
+                             f"{self.cold_start!r}")
         if self.first_trace_changes < 1:
             raise ValueError(f"first_trace_changes must be >= 1 (a chunk of no kinks traces "
                              f"nothing), got {self.first_trace_changes}")
@@ -246,6 +269,7 @@ class ParametricCoordinator:
         self._divergence = DivergenceWatch(self.settings.divergence_bound)
         # The multipliers of the last Newton step: what a solve cut short has reached.
         self._reached: np.ndarray | None = None
+        self._interior: InteriorStart | None = None
 
     # -- rounds ------------------------------------------------------------------------------
 
@@ -276,6 +300,29 @@ class ParametricCoordinator:
         self._commit = None
         for piece in replies.values():
             self.model.set_piece(piece)
+
+    def _interior_round(self, method: str, args: dict[str, tuple],
+                        counters: _Counters) -> dict[str, Any]:
+        if counters.rounds >= self.settings.max_iterations:
+            raise _IterationLimitError
+        try:
+            replies = self.transport.call(method, args)
+        finally:
+            counters.rounds += 1
+        # Every agent solves a barrier KKT system: a round is one effective iteration.
+        counters.agent_answers += len(replies)
+        self._count_solves(len(replies), counters)
+        return replies
+
+    def _interior_start(self, lam: np.ndarray, counters: _Counters) -> InteriorStart:
+        s = self.settings
+        start = interior_point_start(
+            lambda method, args: self._interior_round(method, args, counters),
+            self.model.rows, self.n, lam, s.interior_max_rounds, s.interior_tol,
+            s.interior_centring, s.divergence_bound)
+        counters.coordinator_time_s += start.coordinator_time_s
+        counters.agent_wall_s += start.agent_wall_s
+        return start
 
     # -- Newton loop -------------------------------------------------------------------------
 
@@ -504,7 +551,19 @@ class ParametricCoordinator:
         reports: dict[str, PrimalReport] = {}
         prox_rounds = resyncs = 0
         ray: list[dict[str, PrimalReport]] = []
+        self._interior = None
         try:
+            if lam0 is None and self.settings.cold_start == "interior_point":
+                self._interior = self._interior_start(lam, counters)
+                if self._interior.converged:
+                    # Its multipliers are optimal to its tolerance: the first Newton
+                    # direction is undamped on the curved rows, as after a full step
+                    # across no kink (damped, it stopped at 3e-11 of the coupling terms
+                    # on the Barcelona-size 10 h QP instead of at rounding level).
+                    self._last_kinks = 0
+                    self._last_step = float(np.max(np.abs(self._interior.lam - lam),
+                                                   initial=0.0))
+                lam = self._interior.lam
             self._pieces(lam, counters)
             while True:
                 lam = self._newton(lam, counters)
@@ -614,6 +673,9 @@ class ParametricCoordinator:
             "termination": counters.termination,
             "farkas_direction": self._farkas_direction,
             "trace": counters.trace,
+            "interior_rounds": self._interior.rounds if self._interior else 0,
+            "interior_converged": bool(self._interior and self._interior.converged),
+            "interior_message": self._interior.message if self._interior else "",
         }
         result = SolveResult(method="parametric", status=status, lam=lam,
                              iterations=counters.rounds,

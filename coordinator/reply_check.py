@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from agents.qp.interior_point import SchurBlock
 from agents.qp.piece import DualPiece, DualPoint, DualTrace, PrimalReport
 
 __all__ = ["ReplyMismatchError", "check_answer"]
@@ -73,10 +74,10 @@ def check_answer(name: str, rows: np.ndarray, n_vars: int | None, method: str,
         The decoded answer (:class:`DualPiece`, :class:`DualTrace`, ...).
     """
     t = int(np.size(rows))
-    if isinstance(answer, DualPiece | DualTrace | DualPoint | PrimalReport) \
+    if isinstance(answer, DualPiece | DualTrace | DualPoint | PrimalReport | SchurBlock) \
             and answer.agent != name:
         raise ReplyMismatchError("agent", f"answer for {answer.agent!r}, asked {name!r}")
-    if isinstance(answer, DualPiece | DualTrace | DualPoint):
+    if isinstance(answer, DualPiece | DualTrace | DualPoint | SchurBlock):
         _same("rows", answer.rows, rows)
     if method == "piece":
         if not isinstance(answer, DualPiece):
@@ -131,6 +132,20 @@ def check_answer(name: str, rows: np.ndarray, n_vars: int | None, method: str,
             _shape("x", answer.x, (n_vars,))
         for field in ("x", "objective", "coupling"):
             _finite(field, getattr(answer, field))
+    elif method == "interior":
+        if not isinstance(answer, SchurBlock):
+            raise ReplyMismatchError("type", f"{type(answer).__name__} for an interior request")
+        if request.get("direction") is None:
+            _same("lam", answer.lam, request["lam"])
+        _shape("hessian", answer.hessian, (t, t))
+        for field in ("lam", "shift", "centring", "coupling"):
+            _shape(field, getattr(answer, field), (t,))
+        for field in ("lam", "hessian", "shift", "centring", "coupling", "gap", "residual",
+                      "cost", "primal_step", "dual_step"):
+            _finite(field, getattr(answer, field))
+        if answer.gap < 0 or answer.pairs < 0 or not (0.0 <= answer.primal_step <= 1.0
+                                                      and 0.0 <= answer.dual_step <= 1.0):
+            raise ReplyMismatchError("gap", "negative gap or pairs, or a step outside [0, 1]")
     elif method in ("support", "recenter", "ray") and (not isinstance(answer, float)
                                                 or np.isnan(answer)):
         # support may be -inf (an unbounded direction); a NaN is never an answer

@@ -23,6 +23,7 @@ Methods an agent serves (the ``method`` argument of :meth:`AgentTransport.call`)
 ``"recenter"``  args ``()``              -> float       (proximal step: max |x - old centre|)
 ``"support"``   args ``(y,)``            -> float       (min y'M x over the local set)
 ``"ray"``       args ``(d,)``            -> float       (violation of d as a recession ray)
+``"interior"``  args ``(lam, direction, mu)`` -> SchurBlock (interior-point cold start)
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ from agents.qp.local_agent import AgentSettings, LocalAgent
 from protocol.problem import CoupledProblem, Subproblem
 
 AGENT_METHODS = ("piece", "trace", "update", "point", "augmented", "primal", "recenter",
-                 "support", "ray")
+                 "support", "ray", "interior")
 
 __all__ = [
     "AGENT_METHODS",

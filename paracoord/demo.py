@@ -12,6 +12,7 @@ import argparse
 import sys
 from typing import Any
 
+from coordinator.parametric import ParametricSettings
 from paracoord.launch import LaunchError, Terminated, launch, result_table, water_problem
 from protocol.problem import CoupledProblem
 
@@ -19,11 +20,13 @@ __all__ = ["register", "run_demo"]
 
 
 def run_demo(subsystems: int = 6, size: int = 10, agents: int = 2, seed: int = 1,
-             problem: CoupledProblem | None = None) -> int:
+             problem: CoupledProblem | None = None,
+             settings: ParametricSettings | None = None) -> int:
     """A problem solved by router, coordinator and agent processes; the exit code.
 
-    ``problem`` defaults to a random one of ``subsystems`` x ``size``. Prints
-    the result table and checks the answer against the in-process solve.
+    ``problem`` defaults to a random one of ``subsystems`` x ``size``; ``settings`` are
+    the coordinator's (both solves). Prints the result table and checks the answer
+    against the in-process solve.
     """
     import numpy as np
 
@@ -34,7 +37,7 @@ def run_demo(subsystems: int = 6, size: int = 10, agents: int = 2, seed: int = 1
     if problem is None:
         problem = random_problem(subsystems, size, 2 * subsystems, seed)
     try:
-        outcome = launch(problem, agents, progress=sys.stderr.isatty())
+        outcome = launch(problem, agents, progress=sys.stderr.isatty(), settings=settings)
     except KeyboardInterrupt:
         print("paracoord demo: interrupted; all processes stopped", file=sys.stderr)
         return 130
@@ -44,7 +47,7 @@ def run_demo(subsystems: int = 6, size: int = 10, agents: int = 2, seed: int = 1
         print(f"paracoord demo: error: {exc}", file=sys.stderr)
         return 1
     print(result_table(outcome, problem))
-    ref = solve_parametric(InProcessTransport(problem), problem.n)
+    ref = solve_parametric(InProcessTransport(problem), problem.n, settings)
     res = outcome.result
     if res.lam is not None and ref.lam is not None and res.status == ref.status:
         diff = float(np.max(np.abs(np.asarray(res.lam) - ref.lam), initial=0.0))
@@ -63,12 +66,15 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     problem = water_problem("barcelona", horizon, groups)
     print(f"== Barcelona-size water network, {horizon} h MPC QP: {problem.n_vars} variables, "
           f"{groups} local MPC agents in {agents} processes, over Zenoh ==")
-    code = int(run_demo(agents=agents, problem=problem))
+    # A cold MPC QP: the interior-point start (67 rounds without it, 25 with it).
+    code = int(run_demo(agents=agents, problem=problem,
+                        settings=ParametricSettings(cold_start="interior_point")))
     if code != 0:
         return code
     print("\n== The same QP, every method in this process (ratios in one run) ==")
     report = compare_on_problem(
-        problem, methods=("centralized", "parametric", "lbfgs"), label=f"barcelona {horizon} h"
+        problem, methods=("centralized", "parametric", "lbfgs"), label=f"barcelona {horizon} h",
+        cold_start="interior_point",
     )
     print_report(report, as_json=False)
     return code

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+from coordinator.parametric import ParametricSettings
 from coordinator.result import SolveResult
 from paracoord.cli_args import (
     nonnegative_int,
@@ -329,6 +330,7 @@ def launch(
     status: TextIO | None = None,
     on_started: Callable[[ProcessGroup], None] | None = None,
     on_result: Callable[[LaunchOutcome], None] | None = None,
+    settings: ParametricSettings | None = None,
 ) -> LaunchOutcome:
     """Start router, coordinator and agent processes, solve ``problem``, stop everything.
 
@@ -364,6 +366,8 @@ def launch(
     on_result : callable, optional
         Called with the :class:`LaunchOutcome` as soon as the solve returned
         (before holding).
+    settings : ParametricSettings, optional
+        Coordinator settings sent with the problem.
 
     Raises
     ------
@@ -439,7 +443,8 @@ def launch(
             on_started(group)
         with _progress_bar(client, progress):
             t0 = time.perf_counter()
-            result = client.solve(problem, agents=n_ids, discover_timeout_s=startup_timeout_s)
+            result = client.solve(problem, settings, agents=n_ids,
+                                  discover_timeout_s=startup_timeout_s)
             wall = time.perf_counter() - t0
         result.info.setdefault("wall_time_s", wall)
         outcome = LaunchOutcome(result, deployment, endpoint, groups, wall, startup, group.pids)

@@ -10,6 +10,7 @@ independent installations sharing one router)::
         agent/<id>/solve             queryable  SolveRequest          -> PieceReply | PointReply
                                                                          | PrimalReply
                                                                          | RecenterReply
+                                                                         | InteriorReply
                                                                          | ErrorReply
         coordinator/<name>/solve     queryable  SolveProblemRequest   -> SolveReply | ErrorReply
         coordinator/<name>/update    queryable  UpdateProblemRequest  -> SolveReply | ErrorReply

@@ -17,7 +17,8 @@ AssignRequest              AssignReply                  coordinator -> agent id
 UpdateRequest              AssignReply                  coordinator -> agent id
 SolveRequest               PieceReply / TraceReply /    coordinator -> agent id
                            PointReply / PrimalReply /
-                           RecenterReply / ValueReply
+                           RecenterReply / ValueReply /
+                           InteriorReply
 SolveProblemRequest        SolveReply                   client -> coordinator
 UpdateProblemRequest       SolveReply                   client -> coordinator
 StatusRequest              CoordinatorStatus            client -> coordinator
@@ -64,7 +65,7 @@ PROTOCOL_VERSION = 3
 
 #: Methods an agent serves (same names as :data:`coordinator.transport.AGENT_METHODS`).
 AgentMethod = Literal["piece", "trace", "point", "augmented", "primal", "recenter", "support",
-                      "ray"]
+                      "ray", "interior"]
 
 #: Error kinds carried by :class:`ErrorReply` (those of ``agents.qp.errors.AgentError`` and more).
 ErrorKind = Literal["infeasible", "solver", "timeout", "protocol", "not_assigned", "busy",
@@ -94,6 +95,9 @@ def _validate_array(value: Any, info: ValidationInfo) -> np.ndarray:
         return arr
     raise ValueError(f"expected an array, got {type(value).__name__}")
 
+
+#: A setting's value that names a choice (``ParametricSettings.cold_start``).
+SettingName = Annotated[str, Field(max_length=64)]
 
 #: A numpy array field: raw bytes on the wire, checked on decode.
 Array = Annotated[
@@ -228,6 +232,26 @@ class PrimalMsg(BaseModel):
     kkt_residual: float
 
 
+class SchurBlockMsg(BaseModel):
+    """An :class:`agents.qp.interior_point.SchurBlock` (one interior-point iteration)."""
+
+    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
+
+    agent: str
+    rows: Array
+    lam: Array
+    hessian: Array
+    shift: Array
+    centring: Array
+    coupling: Array
+    gap: float
+    pairs: int
+    residual: float
+    cost: float
+    primal_step: float
+    dual_step: float
+
+
 class VectorUpdate(BaseModel):
     """New vectors of one subproblem (``None`` keeps the current one)."""
 
@@ -333,6 +357,7 @@ class SolveRequest(Message):
     extend: bool = False
     target: Array | None = None
     rho: float | None = None
+    mu: float | None = None
 
 
 class PieceReply(Message):
@@ -365,6 +390,14 @@ class PrimalReply(Message):
     type: Literal["primal"] = "primal"
     request_id: str
     report: PrimalMsg
+
+
+class InteriorReply(Message):
+    """Reply to an ``interior`` request: the agent's block of the reduced Newton system."""
+
+    type: Literal["interior"] = "interior"
+    request_id: str
+    block: SchurBlockMsg
 
 
 class RecenterReply(Message):
@@ -426,7 +459,8 @@ class SolveProblemRequest(Message):
     type: Literal["solve_problem"] = "solve_problem"
     request_id: str
     problem: ProblemMsg
-    settings: dict[str, float | int | bool] = Field(default_factory=dict)
+    #: Coordinator settings (numbers, flags and short names such as ``cold_start``).
+    settings: dict[str, float | int | bool | SettingName] = Field(default_factory=dict)
     agent_settings: dict[str, float | int | bool] = Field(default_factory=dict)
     lam0: Array | None = None
     agents: int | None = Field(default=None, ge=1, le=100_000)

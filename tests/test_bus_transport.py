@@ -250,6 +250,24 @@ def test_continued_rays_travel_over_the_bus(zenoh_env):
     assert_same_calls(rec, ref_rec)
 
 
+def test_the_interior_point_start_travels_over_the_bus(zenoh_env):
+    # Its blocks (dense Schur blocks, steps, gaps) over Zenoh: the same requests and the
+    # same answer as in process.
+    bus, deployment, _router, _procs = zenoh_env
+    problem = random_problem(3, 12, 6, 22, kind="generic")
+    settings = ParametricSettings(cold_start="interior_point")
+    ref_rec = Recording(InProcessTransport(problem))
+    ref = solve_parametric(ref_rec, problem.n, settings)
+    transport = assign_problem(bus, deployment, problem, ["a00", "a01", "a02"],
+                               policy=RetryPolicy(timeout_s=20.0, retries=2))
+    rec = Recording(transport)
+    res = solve_parametric(rec, problem.n, settings)
+    assert ref.info["interior_converged"] and res.info["interior_converged"]
+    assert sum(method == "interior" for method, _ in rec.calls) == ref.info["interior_rounds"]
+    assert_same_solution(res, ref)
+    assert_same_calls(rec, ref_rec)
+
+
 def test_agent_from_file_is_kept_not_resent(zenoh_env, tmp_path):
     from protocol.qpformat import save_problem
 

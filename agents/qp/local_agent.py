@@ -9,6 +9,9 @@ The agent is pure numerics (no I/O): transports call its methods.
   changes of the Hessian at its kinks (the homotopy line search);
 * ``commit=t`` on any request - the coordinator chose ``lam + t d`` on the last
   ray: the agent puts its active set there (no solve);
+* :meth:`LocalAgent.interior` - one iteration of the distributed interior-point
+  cold start (:mod:`agents.qp.interior_point`): a step along the coordinator's
+  direction and the agent's block of the next reduced Newton system;
 * :meth:`LocalAgent.update_vectors` - new ``f``, ``b``, ``beq``, ``lb``, ``ub``
   (an MPC step): the factorizations and the active set are kept and the next
   answer starts from them (served from the region when still optimal).
@@ -41,6 +44,7 @@ import scipy.sparse as sp
 
 from agents.qp.errors import AgentError
 from agents.qp.homotopy import PathSegment
+from agents.qp.interior_point import InteriorPointIterate, SchurBlock
 from agents.qp.local_qp import LocalQP
 from agents.qp.path_solver import PathSolver
 from agents.qp.piece import DualPiece, DualPoint, DualTrace, PrimalReport
@@ -187,6 +191,8 @@ class LocalAgent:
         self._pending: _PendingRay | None = None
         self._aug: tuple[float, LocalQP, PathSolver] | None = None
         self._last_x: np.ndarray | None = None
+        # The interior-point cold start's iterate and the multipliers of its last block.
+        self._interior: tuple[InteriorPointIterate, np.ndarray] | None = None
         self.solves = 0
 
     def _new_solver(self, qp: LocalQP) -> PathSolver:
@@ -394,6 +400,65 @@ class LocalAgent:
         return PrimalReport(agent=self.name, x=x, objective=self.subproblem.objective(x),
                             coupling=self._M @ x, kkt_residual=residual)
 
+    def interior(self, lam: np.ndarray, direction: np.ndarray | None = None,
+                 mu: float = 0.0) -> SchurBlock:
+        """One iteration of the distributed interior-point cold start.
+
+        Parameters
+        ----------
+        lam : (t,) ndarray
+            Without ``direction``: the multipliers to start at (a new iterate). With
+            it: the coordinator's multipliers (checked, not used: the step is counted
+            from the last block's).
+        direction : (t,) ndarray, optional
+            Change of the multipliers from those of the last block; the agent steps
+            along its Newton direction for it and for ``mu``.
+        mu : float
+            Centring target of the step.
+
+        Returns
+        -------
+        SchurBlock
+            The block of the reduced Newton system at the new iterate.
+
+        Raises
+        ------
+        AgentError
+            ``protocol`` for a step without a start or with a wrong shape, ``solver``
+            when the KKT system cannot be factorized or the iterate is not finite.
+        """
+        lam = self._check_lam(lam)
+        primal = dual = 1.0
+        if direction is not None:
+            direction = self._check_lam(direction, "direction")
+            mu = float(mu)
+            if self._interior is None or not np.isfinite(mu) or mu < 0.0:
+                raise AgentError(self.name, "protocol", "interior-point step without a "
+                                 "start, or with a centring target that is not >= 0")
+        try:
+            if direction is None:
+                it = InteriorPointIterate(self._qp, self._solver.bl, self._solver.bu,
+                                          self._g(lam))
+                view = lam.copy()
+            else:
+                assert self._interior is not None
+                it, last = self._interior
+                primal, dual = it.step(direction, mu)
+                view = last + dual * direction
+            hessian, shift, centring, coupling, gap, residual, cost = it.block(self._g(view))
+        except RuntimeError as err:  # SuperLU: the KKT matrix is singular
+            self._interior = None
+            raise AgentError(self.name, "solver", f"interior-point start: {err}") from err
+        if not (np.all(np.isfinite(hessian)) and np.isfinite(gap + residual + cost)):
+            self._interior = None
+            raise AgentError(self.name, "solver", "interior-point start: the iterate is not "
+                             "finite")
+        self._interior = (it, view)
+        return SchurBlock(agent=self.name, rows=self.rows, lam=view, hessian=hessian,
+                          shift=shift, centring=centring, coupling=coupling, gap=gap,
+                          pairs=it.pairs, residual=residual, cost=cost, primal_step=primal,
+                          dual_step=dual)
+
     def augmented(self, target: np.ndarray, rho: float) -> DualPoint:
         """Solve ``min J(x) + rho/2 |M x - target|^2`` over the local set (for ADMM).
 
@@ -560,6 +625,7 @@ class LocalAgent:
             self._suggest_shifted(np.asarray(shift, dtype=np.int64))
         self._pending = None
         self._aug = None
+        self._interior = None
 
     def _suggest_shifted(self, shift: np.ndarray) -> None:
         qp = self._qp

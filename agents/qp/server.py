@@ -30,7 +30,7 @@ import numpy as np
 from agents.qp.errors import AgentError
 from agents.qp.fallback import LocalPlan, LocalPlanSample, advance_plan
 from agents.qp.local_agent import AgentSettings, LocalAgent
-from agents.qp.wire import piece_to_msg, point_to_msg, primal_to_msg, trace_to_msg
+from agents.qp.wire import block_to_msg, piece_to_msg, point_to_msg, primal_to_msg, trace_to_msg
 from protocol import keys
 from protocol.bus.base import Bus, Declaration, ReplyCache, close_all
 from protocol.codec import CodecLimits, ProtocolError
@@ -47,6 +47,7 @@ from protocol.messages import (
     AssignReply,
     AssignRequest,
     ErrorReply,
+    InteriorReply,
     Message,
     PieceReply,
     PointReply,
@@ -444,6 +445,13 @@ class AgentServer:
             trace = agent.trace(np.asarray(msg.direction, dtype=float), float(msg.t_end),
                                 msg.commit, msg.max_changes, msg.slope_rest, msg.extend)
             return TraceReply(request_id=rid, trace=trace_to_msg(trace))
+        if method == "interior":
+            if msg.lam is None:
+                raise ProtocolError("interior request without lam", "lam")
+            direction = None if msg.direction is None else np.asarray(msg.direction, dtype=float)
+            block = agent.interior(np.asarray(msg.lam, dtype=float), direction,
+                                   0.0 if msg.mu is None else float(msg.mu))
+            return InteriorReply(request_id=rid, block=block_to_msg(block))
         if method == "augmented":
             if msg.target is None or msg.rho is None:
                 raise ProtocolError("augmented request needs target and rho", "target")

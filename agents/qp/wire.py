@@ -10,10 +10,13 @@ from __future__ import annotations
 
 import dataclasses
 
+from agents.qp.interior_point import SchurBlock
 from agents.qp.piece import DualPiece, DualPoint, DualTrace, PrimalReport
-from protocol.messages import PieceMsg, PointMsg, PrimalMsg, TraceMsg
+from protocol.messages import PieceMsg, PointMsg, PrimalMsg, SchurBlockMsg, TraceMsg
 
 __all__ = [
+    "block_from_msg",
+    "block_to_msg",
     "piece_from_msg",
     "piece_to_msg",
     "point_from_msg",
@@ -73,3 +76,17 @@ def primal_to_msg(report: PrimalReport) -> PrimalMsg:
 def primal_from_msg(msg: PrimalMsg) -> PrimalReport:
     """Primal report from its wire form."""
     return PrimalReport(**{name: getattr(msg, name) for name in PrimalMsg.model_fields})
+
+
+def block_to_msg(block: SchurBlock) -> SchurBlockMsg:
+    """Wire form of an interior-point block."""
+    return SchurBlockMsg(**{name: getattr(block, name) for name in SchurBlockMsg.model_fields})
+
+
+def block_from_msg(msg: SchurBlockMsg) -> SchurBlock:
+    """Interior-point block from its wire form."""
+    values = {name: getattr(msg, name) for name in SchurBlockMsg.model_fields}
+    for name in ("gap", "residual", "cost", "primal_step", "dual_step"):
+        values[name] = float(values[name])
+    values["pairs"] = int(values["pairs"])
+    return SchurBlock(**values)

@@ -139,13 +139,16 @@ def compare_on_problem(
     tol: float = 1e-6,
     max_iterations: int = 5000,
     label: str = "",
+    cold_start: str = "none",
 ) -> dict[str, Any]:
-    """Every method on one given problem, as a one-case report for :func:`format_table`."""
+    """Every method on one given problem, as a one-case report for :func:`format_table`
+    (``cold_start``: that of the parametric method)."""
     reference = solve(problem, "centralized")
     rows = {
         method: _row(
             reference if method == "centralized"
-            else solve(problem, method, tol=tol, max_iterations=max_iterations),
+            else solve(problem, method, tol=tol, max_iterations=max_iterations,
+                       cold_start=cold_start),
             reference,
         )
         for method in methods

@@ -121,6 +121,10 @@ class WaterBenchConfig:
         Round limit of the parametric coordinator and of L-BFGS.
     admm_max_iterations : int
         Round limit of ADMM.
+    cold_start : {"interior_point", "none"}
+        How the parametric coordinator starts the cold first step
+        (:class:`coordinator.parametric.ParametricSettings`): the distributed
+        interior-point method, or the exact Newton steps from zeros.
     show_progress : bool
         Progress bar on stderr.
     """
@@ -137,6 +141,7 @@ class WaterBenchConfig:
     tol: float = 1e-6
     max_iterations: int = 2000
     admm_max_iterations: int = 500
+    cold_start: str = "interior_point"
     show_progress: bool = True
 
     def n_agents(self) -> int:
@@ -362,7 +367,8 @@ def _run_distributed(
     cfg: WaterBenchConfig,
 ) -> SolveResult:
     if method == "parametric":
-        settings = ParametricSettings(max_iterations=cfg.max_iterations)
+        settings = ParametricSettings(max_iterations=cfg.max_iterations,
+                                      cold_start=cfg.cold_start)
         return solve_parametric(transport, problem.n, settings, lam0=lam0)
     if method == "lbfgs":
         settings_l = LbfgsSettings(tol=0.0, max_iterations=cfg.max_iterations)
@@ -385,7 +391,8 @@ def _flows_or_nan(layout: MpcLayout, result: SolveResult) -> np.ndarray | None:
 
 #: Per-step counters of the parametric method, copied from ``SolveResult.info``.
 _PARAMETRIC_COUNTS = ("newton_steps", "extension_rounds", "agent_answers", "served_from_region",
-                      "active_set_changes", "useful_changes", "coordinator_time_s")
+                      "active_set_changes", "useful_changes", "coordinator_time_s",
+                      "interior_rounds")
 #: Agents' CPU phases and counts of interior-point proposals (all of them, and those made
 #: because a shifted plan's set was farther than its budget), summed over the agents
 #: (``LocalAgent.stats``), per step.
@@ -761,6 +768,7 @@ def _config_from_args(args: argparse.Namespace) -> WaterBenchConfig:
         tol=args.tol,
         max_iterations=args.max_iterations,
         admm_max_iterations=args.admm_max_iterations,
+        cold_start=args.cold_start,
         show_progress=not args.no_progress,
     )
 
@@ -831,6 +839,10 @@ def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
     b.add_argument("--max-iterations", type=positive_int, default=2000,
                    help="round limit of parametric and L-BFGS")
     b.add_argument("--admm-max-iterations", type=positive_int, default=500)
+    b.add_argument("--cold-start", choices=("interior_point", "none"), default="interior_point",
+                   help="start of the parametric coordinator's cold first step: the "
+                        "distributed interior-point method (default) or exact Newton steps "
+                        "from zeros")
     b.add_argument("--scale-sweep", type=int_list, default=None,
                    help="run scaled_network(k) for each k (Figure 27), e.g. 1,2,4")
     b.add_argument("--plots", default=None, type=writable_directory,

@@ -32,6 +32,7 @@ def _cmd_solve(args: argparse.Namespace) -> int:
             tol=args.tol,
             solver=args.solver,
             max_iterations=args.max_iterations,
+            cold_start=args.cold_start,
         )
     except (ProblemError, OSError) as err:
         return report_error(args, str(err), EXIT_USAGE)
@@ -64,5 +65,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--max-iterations", type=positive_int, default=None,
                    help="round limit of the distributed methods, iteration limit of the "
                    "centralized solver")
+    p.add_argument("--cold-start", choices=("none", "interior_point"), default="none",
+                   help="start of the parametric method: exact Newton steps from zeros "
+                   "(default) or the distributed interior-point method first")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_solve)

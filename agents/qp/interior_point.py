@@ -1,0 +1,227 @@
+"""One agent's part of a distributed primal-dual interior-point method (the cold start).
+
+From cold multipliers the exact Newton steps of parametric coordination cross thousands
+of kinks (116 rounds for the Barcelona-size 24 h QP), where a path-following method
+crosses none. The coupled problem ``min sum J_i(x_i)`` subject to the local constraints
+and ``sum M_i x_i = n`` is solved by primal-dual path following whose Newton system is
+reduced to the coupling multipliers: agent ``i`` contributes its block ``M_i P_i M_i'``
+of the Schur complement (``P_i`` the ``x`` block of the inverse of its barrier KKT
+matrix) and the images under ``M_i`` of its Newton direction for a fixed coupling
+multiplier; the coordinator sums them, solves for the direction of the multipliers and
+sends each agent its part. Every agent then steps with its own step lengths (the
+fraction to the boundary of its own slacks and multipliers), so one iteration costs one
+round; the coordinator keeps the views consistent (:class:`SchurBlock` carries the
+multipliers each block was formed at). The exact engine starts from the multipliers
+this reaches and certifies the answer: this method only shortens the way there.
+
+Local problem in the stacked form of :class:`agents.qp.local_qp.LocalQP`,
+``bl <= [I; Aeq; A] x <= bu``: the equality rows (``bl = bu``) stay equalities, every
+finite side of the others becomes a row ``a'x + s = beta`` with a slack ``s > 0`` and a
+multiplier ``z > 0``. Pure numerics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from agents.qp.local_qp import LocalQP
+
+__all__ = ["FRACTION_TO_BOUNDARY", "InteriorPointIterate", "SchurBlock"]
+
+#: Part of the distance to the boundary a step may cover (slacks and multipliers).
+FRACTION_TO_BOUNDARY = 0.995
+#: Static regularization of the KKT matrix, relative to the largest diagonal entry of
+#: ``H`` (at least 1): the equality block gets ``-delta``, so dependent equality rows
+#: leave it nonsingular.
+_STATIC_REG = 1e-11
+
+
+@dataclass(frozen=True)
+class SchurBlock:
+    """One agent's block of the reduced Newton system of an interior-point iteration.
+
+    The agent's Newton direction for the multiplier change ``dlam`` (its own rows) and
+    the centring target ``mu`` has coupling image
+    ``M dx = shift + mu * centring - hessian @ dlam``, ``dlam`` counted from ``lam``.
+
+    Attributes
+    ----------
+    agent : str
+        Subproblem name.
+    rows : (t,) int ndarray
+        Global coupling rows touched.
+    lam : (t,) ndarray
+        Multipliers the block was formed at (the agent's dual variables follow its own
+        dual step, so they can differ from the coordinator's).
+    hessian : (t, t) ndarray
+        ``M P M'``, symmetric positive semidefinite.
+    shift, centring : (t,) ndarray
+        See above.
+    coupling : (t,) ndarray
+        ``M x`` at the current iterate.
+    gap : float
+        ``s'z`` (complementarity) of the current iterate.
+    pairs : int
+        Number of slack and multiplier pairs.
+    residual : float
+        Largest residual of the local equations (stationarity, equality and slack
+        rows), each relative to ``1 +`` the largest entry of its data.
+    cost : float
+        Local cost at the current iterate (the scale of the gap).
+    primal_step, dual_step : float
+        Step lengths of the step that led here (1 for a start).
+    """
+
+    agent: str
+    rows: np.ndarray
+    lam: np.ndarray
+    hessian: np.ndarray
+    shift: np.ndarray
+    centring: np.ndarray
+    coupling: np.ndarray
+    gap: float
+    pairs: int
+    residual: float
+    cost: float
+    primal_step: float
+    dual_step: float
+    #: Rounds count the agents that changed something; an iteration changes every agent.
+    changes: int = 1
+
+
+def _fraction_to_boundary(v: np.ndarray, dv: np.ndarray) -> float:
+    """Longest step in [0, 1] keeping ``v + a dv`` positive, shortened by the fraction."""
+    falling = dv < 0
+    if not falling.any():
+        return 1.0
+    return min(1.0, FRACTION_TO_BOUNDARY * float(np.min(-v[falling] / dv[falling])))
+
+
+class InteriorPointIterate:
+    """A primal-dual iterate of one local QP and its factorized barrier KKT system.
+
+    Parameters
+    ----------
+    qp : LocalQP
+        The local problem (its Hessian, rows, coupling rows ``M``).
+    bl, bu : (n + p + m,) ndarray
+        Current sides of the stacked rows (an MPC step moves them in place).
+    g : (n,) ndarray
+        Linear cost at the starting multipliers (``f + M' lam``).
+    """
+
+    def __init__(self, qp: LocalQP, bl: np.ndarray, bu: np.ndarray, g: np.ndarray) -> None:
+        n = qp.n
+        C = sp.vstack([sp.identity(n, format="csr"), qp.G], format="csr")
+        eq = qp.is_eq
+        upper = ~eq & np.isfinite(bu)
+        lower = ~eq & np.isfinite(bl)
+        self.n = n
+        self.H = sp.csr_matrix(qp.H)
+        self.M = sp.csr_matrix(qp.M)
+        self.E = sp.csr_matrix(C[np.flatnonzero(eq)])
+        self.e = np.asarray(bu[eq], dtype=float)
+        # Every finite side of a non-equality row as ``a'x <= beta``.
+        self.A = sp.vstack([C[np.flatnonzero(upper)], -C[np.flatnonzero(lower)]], format="csr")
+        self.beta = np.concatenate([bu[upper], -bl[lower]])
+        self.AT = self.A.T.tocsr()
+        self.ET = self.E.T.tocsr()
+        self._MT = self.M.T.toarray()
+        self._h_scale = max(1.0, float(np.max(np.abs(self.H.diagonal()), initial=0.0)))
+        self._e_scale = 1.0 + float(np.max(np.abs(self.e), initial=0.0))
+        self._beta_scale = 1.0 + float(np.max(np.abs(self.beta), initial=0.0))
+        m, p = self.A.shape[0], self.E.shape[0]
+        self._p = p
+        # Start: least squares on the inequality rows within the equalities, slacks and
+        # multipliers at least 1 (the usual start of infeasible path following).
+        lu = self._factor(np.ones(m))
+        sol = lu.solve(np.concatenate([-g + self.AT @ self.beta, self.e]))
+        self.x, self.y = sol[:n], sol[n:]
+        self.s = np.maximum(self.beta - self.A @ self.x, 1.0)
+        self.z = np.ones(m)
+        self._cache: tuple | None = None
+
+    def _factor(self, D: np.ndarray) -> spla.SuperLU:
+        Kxx = (self.H + self.AT @ sp.diags(D) @ self.A).tocsc()
+        # Relative to H, not to the barrier terms: those grow without bound as slacks
+        # reach zero, and a regularization that grew with them left equality residuals
+        # of 1e-4 where bounds and an equality were nearly dependent.
+        delta = _STATIC_REG * self._h_scale
+        K = sp.bmat([[Kxx, self.ET], [self.E, -delta * sp.identity(self._p)]], format="csc")
+        return spla.splu(K)
+
+    def block(self, g: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Factorize the barrier KKT system at the current iterate with linear cost ``g``.
+
+        Returns
+        -------
+        hessian, shift, centring, coupling : ndarray
+            See :class:`SchurBlock`.
+        gap, residual, cost : float
+            See :class:`SchurBlock`.
+        """
+        x, s, z, y = self.x, self.s, self.z, self.y
+        n, p = self.n, self._p
+        rd = self.H @ x + g + self.ET @ y + self.AT @ z
+        re = self.E @ x - self.e
+        rp = self.A @ x + s - self.beta
+        D = z / s
+        lu = self._factor(D)
+        # Direction for target mu: rhs = base + mu * unit - [M' dlam; 0].
+        base = np.concatenate([-rd - self.AT @ (z * rp / s - z), -re])
+        unit = np.concatenate([-self.AT @ (1.0 / s), np.zeros(p)])
+        coupling_cols = np.vstack([self._MT, np.zeros((p, self._MT.shape[1]))])
+        sol = lu.solve(np.column_stack([base, unit, coupling_cols]))
+        self._cache = (sol, rp, D)
+        X = sol[:n]
+        hessian = np.asarray(self.M @ X[:, 2:])
+        hessian = 0.5 * (hessian + hessian.T)
+        residual = max(
+            float(np.max(np.abs(rd), initial=0.0)) / (1.0 + float(np.max(np.abs(g), initial=0.0))),
+            float(np.max(np.abs(re), initial=0.0)) / self._e_scale,
+            float(np.max(np.abs(rp), initial=0.0)) / self._beta_scale,
+        )
+        cost = float(0.5 * x @ (self.H @ x) + g @ x)
+        return (hessian, np.asarray(self.M @ X[:, 0]), np.asarray(self.M @ X[:, 1]),
+                np.asarray(self.M @ x), float(s @ z), residual, cost)
+
+    def step(self, dlam: np.ndarray, mu: float) -> tuple[float, float]:
+        """Step along the direction for multiplier change ``dlam`` and target ``mu``.
+
+        Parameters
+        ----------
+        dlam : (t,) ndarray
+            Change of the coupling multipliers, counted from those of the last block.
+        mu : float
+            Centring target of the complementarity products.
+
+        Returns
+        -------
+        primal_step, dual_step : float
+            The step lengths taken (fraction to the boundary of ``s`` and of ``z``).
+        """
+        if self._cache is None:
+            raise RuntimeError("step before block")
+        sol, rp, D = self._cache
+        self._cache = None
+        full = sol[:, 0] + mu * sol[:, 1] - sol[:, 2:] @ dlam
+        dx, dy = full[: self.n], full[self.n :]
+        s, z = self.s, self.z
+        Adx = self.A @ dx
+        ds = -rp - Adx
+        dz = (mu - s * z + z * rp) / s + D * Adx
+        primal, dual = _fraction_to_boundary(s, ds), _fraction_to_boundary(z, dz)
+        self.x = self.x + primal * dx
+        self.s = s + primal * ds
+        self.y = self.y + dual * dy
+        self.z = z + dual * dz
+        return primal, dual
+
+    @property
+    def pairs(self) -> int:
+        """Number of slack and multiplier pairs."""
+        return int(self.s.size)
