@@ -208,10 +208,10 @@ def interior_point_start(
             lam = lam + min(b.dual_step for b in blocks.values()) * d
         coupling, gap, residual = _measures(blocks, n)
         if coupling <= tol and gap <= tol:
-            # Dependent local equalities can hold a local residual above the tolerance
-            # (the static regularization leaves their inconsistency in place): once it
-            # no longer halves in STALL_ROUNDS rounds, the multipliers are as good as
-            # they get.
+            # Nearly dependent local rows can hold a local residual above the tolerance
+            # (the static regularization of the equality block keeps what the rows
+            # cannot meet together): once it no longer halves in STALL_ROUNDS rounds,
+            # the multipliers are as good as they get.
             residuals.append(residual)
             stalled = (len(residuals) > STALL_ROUNDS
                        and residual > 0.5 * residuals[-1 - STALL_ROUNDS])
