@@ -34,6 +34,11 @@ __all__ = ["FRACTION_TO_BOUNDARY", "InteriorPointIterate", "SchurBlock"]
 
 #: Part of the distance to the boundary a step may cover (slacks and multipliers).
 FRACTION_TO_BOUNDARY = 0.995
+#: Local centring before the first block: down to this part of the start's mean
+#: complementarity (0.003 to 0.03 gave the same rounds on the Barcelona-size QPs, 0.001
+#: and below more), in at most CENTRE_ITERATIONS steps.
+CENTRE_FRACTION = 0.01
+CENTRE_ITERATIONS = 20
 #: Static regularization of the KKT matrix, relative to the largest diagonal entry of
 #: ``H`` (at least 1): the equality block gets ``-delta``, so dependent equality rows
 #: leave it nonsingular.
@@ -144,6 +149,61 @@ class InteriorPointIterate:
         self.s = np.maximum(self.beta - self.A @ self.x, 1.0)
         self.z = np.ones(m)
         self._cache: tuple | None = None
+        self._centre(g)
+
+    def _centre(self, g: np.ndarray) -> None:
+        """Local path following at fixed multipliers, before the first block (no rounds).
+
+        From the least-squares start the first rounds went to the local residuals, with
+        steps of 0.01 of the direction; centred first, down to CENTRE_FRACTION of the
+        start's mean complementarity, the cold Barcelona-size QPs took 21 rounds
+        instead of 25 (10 h) and 26 instead of 31 (24 h).
+        """
+        m = self.s.size
+        if not m:
+            return
+        target = CENTRE_FRACTION * float(self.s @ self.z) / m
+        zero = np.zeros(self.M.shape[0])
+        for _ in range(CENTRE_ITERATIONS):
+            residual = self._residuals(g)[3]
+            mean = float(self.s @ self.z) / m
+            if residual <= 1e-8 and mean <= 1.5 * target:
+                return
+            self._solve(g, coupling=False)
+            self.step(zero, max(0.1 * mean, target))
+
+    def _residuals(self, g: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """Stationarity, equality and slack residuals, and the largest relative one."""
+        x, s, z = self.x, self.s, self.z
+        rd = self.H @ x + g + self.ET @ self.y + self.AT @ z
+        re = self.E @ x - self.e
+        rp = self.A @ x + s - self.beta
+        residual = max(
+            float(np.max(np.abs(rd), initial=0.0)) / (1.0 + float(np.max(np.abs(g), initial=0.0))),
+            float(np.max(np.abs(re), initial=0.0)) / self._e_scale,
+            float(np.max(np.abs(rp), initial=0.0)) / self._beta_scale,
+        )
+        return rd, re, rp, residual
+
+    def _solve(self, g: np.ndarray, coupling: bool) -> np.ndarray:
+        """Factorize at the current iterate and solve for the direction's parts: the base,
+        the unit centring target and (with ``coupling``) one column per coupling row."""
+        s, z, p = self.s, self.z, self._p
+        rd, re, rp, _ = self._residuals(g)
+        D = z / s
+        lu = self._factor(D)
+        # Direction for target mu: rhs = base + mu * unit - [M' dlam; 0].
+        base = np.concatenate([-rd - self.AT @ (z * rp / s - z), -re])
+        unit = np.concatenate([-self.AT @ (1.0 / s), np.zeros(p)])
+        rhs = np.column_stack([base, unit])
+        t = self._MT.shape[1]
+        if coupling:
+            sol = lu.solve(np.column_stack([rhs, np.vstack([self._MT, np.zeros((p, t))])]))
+        else:
+            # Local centring: the multipliers stay, no coupling columns to solve for.
+            sol = np.column_stack([lu.solve(rhs), np.zeros((rhs.shape[0], t))])
+        self._cache = (sol, rp, D)
+        return sol
 
     def _factor(self, D: np.ndarray) -> spla.SuperLU:
         Kxx = (self.H + self.AT @ sp.diags(D) @ self.A).tocsc()
@@ -164,30 +224,14 @@ class InteriorPointIterate:
         gap, residual, cost : float
             See :class:`SchurBlock`.
         """
-        x, s, z, y = self.x, self.s, self.z, self.y
-        n, p = self.n, self._p
-        rd = self.H @ x + g + self.ET @ y + self.AT @ z
-        re = self.E @ x - self.e
-        rp = self.A @ x + s - self.beta
-        D = z / s
-        lu = self._factor(D)
-        # Direction for target mu: rhs = base + mu * unit - [M' dlam; 0].
-        base = np.concatenate([-rd - self.AT @ (z * rp / s - z), -re])
-        unit = np.concatenate([-self.AT @ (1.0 / s), np.zeros(p)])
-        coupling_cols = np.vstack([self._MT, np.zeros((p, self._MT.shape[1]))])
-        sol = lu.solve(np.column_stack([base, unit, coupling_cols]))
-        self._cache = (sol, rp, D)
-        X = sol[:n]
+        x = self.x
+        residual = self._residuals(g)[3]
+        X = self._solve(g, coupling=True)[: self.n]
         hessian = np.asarray(self.M @ X[:, 2:])
         hessian = 0.5 * (hessian + hessian.T)
-        residual = max(
-            float(np.max(np.abs(rd), initial=0.0)) / (1.0 + float(np.max(np.abs(g), initial=0.0))),
-            float(np.max(np.abs(re), initial=0.0)) / self._e_scale,
-            float(np.max(np.abs(rp), initial=0.0)) / self._beta_scale,
-        )
         cost = float(0.5 * x @ (self.H @ x) + g @ x)
         return (hessian, np.asarray(self.M @ X[:, 0]), np.asarray(self.M @ X[:, 1]),
-                np.asarray(self.M @ x), float(s @ z), residual, cost)
+                np.asarray(self.M @ x), float(self.s @ self.z), residual, cost)
 
     def step(self, dlam: np.ndarray, mu: float) -> tuple[float, float]:
         """Step along the direction for multiplier change ``dlam`` and target ``mu``.
