@@ -73,6 +73,10 @@ class SolveResult:
             out["recoveries"] = self.info["recoveries"]
         if self.info.get("rolled_forward"):
             out["rolled_forward"] = self.info["rolled_forward"]
+        if self.info.get("interior_rounds"):
+            out["interior_start"] = {"rounds": int(self.info["interior_rounds"]),
+                                     "converged": bool(self.info["interior_converged"]),
+                                     "message": str(self.info["interior_message"])}
         cert = self.info.get("certificate")
         if cert is not None:
             out["certificate"] = {k: _finite_or_none(v) for k, v in cert.items()}

@@ -46,6 +46,21 @@ def test_parametric_and_centralized_agree_through_the_cli(tmp_path):
     assert abs(par["objective"] - cen["objective"]) <= 1e-6 * (1 + abs(cen["objective"]))
 
 
+def test_the_interior_point_start_is_a_flag_of_solve(tmp_path):
+    path = tmp_path / "p.json"
+    save_problem(random_problem(4, 8, 5, seed=2), path)
+    par = json.loads(_run("solve", str(path), "--cold-start", "interior_point", "--json").stdout)
+    cen = json.loads(_run("solve", str(path), "--method", "centralized", "--json").stdout)
+    assert par["status"] == "optimal"
+    assert par["interior_start"]["rounds"] >= 1 and par["interior_start"]["converged"]
+    assert par["iterations"] > par["interior_start"]["rounds"]
+    assert abs(par["objective"] - cen["objective"]) <= 1e-6 * (1 + abs(cen["objective"]))
+    text = _run("solve", str(path), "--cold-start", "interior_point")
+    assert "interior start:" in text.stdout and "converged" in text.stdout
+    bad = _run("solve", str(path), "--cold-start", "barrier")
+    assert bad.returncode == 2 and "invalid choice" in bad.stderr and "Traceback" not in bad.stderr
+
+
 def test_infeasible_problem_reports_status_and_message(tmp_path):
     path = tmp_path / "p.json"
     save_problem(random_problem(3, 6, 4, seed=0, kind="infeasible_coupling"), path)

@@ -28,6 +28,13 @@ INTERIOR = ParametricSettings(cold_start="interior_point")
 #: Kinds whose Hessians are positive definite: no proximal term, so the start's
 #: multipliers are those of the problem itself.
 _DEFINITE_KINDS = ("generic", "licq", "weakly_active", "redundant", "equality")
+#: Sizes of the random instances.
+_SIZES = {
+    "subsystems": st.integers(2, 6),
+    "size": st.integers(5, 25),
+    "coupling": st.integers(1, 12),
+    "seed": st.integers(0, 10_000),
+}
 
 
 def _dual_value(problem: CoupledProblem, lam: np.ndarray) -> float:
@@ -53,13 +60,7 @@ def _start(problem: CoupledProblem):
                                     divergence_bound=1e12)
 
 
-@given(
-    subsystems=st.integers(2, 6),
-    size=st.integers(5, 25),
-    coupling=st.integers(1, 12),
-    seed=st.integers(0, 10_000),
-    kind=st.sampled_from(_DEFINITE_KINDS),
-)
+@given(**_SIZES, kind=st.sampled_from(_DEFINITE_KINDS))
 def test_the_start_reaches_multipliers_of_nearly_optimal_dual_value(subsystems, size,
                                                                      coupling, seed, kind):
     problem = random_problem(subsystems, size, coupling, seed=seed, kind=kind)
@@ -72,13 +73,7 @@ def test_the_start_reaches_multipliers_of_nearly_optimal_dual_value(subsystems, 
     assert -1e-8 * scale <= gap <= 1e-6 * scale
 
 
-@given(
-    subsystems=st.integers(2, 6),
-    size=st.integers(5, 25),
-    coupling=st.integers(1, 12),
-    seed=st.integers(0, 10_000),
-    kind=st.sampled_from(FEASIBLE_KINDS),
-)
+@given(**_SIZES, kind=st.sampled_from(FEASIBLE_KINDS))
 def test_solves_started_by_the_interior_point_method_match_the_oracle(subsystems, size,
                                                                       coupling, seed, kind):
     problem = random_problem(subsystems, size, coupling, seed=seed, kind=kind)

@@ -44,6 +44,9 @@ def _cmd_solve(args: argparse.Namespace) -> int:
             print(f"objective:         {result.objective:.10g}")
         effective = result.effective_iterations
         print(f"iterations:        {result.iterations} ({effective:.2f} effective)")
+        if result.info.get("interior_rounds"):
+            print(f"interior start:    {result.info['interior_rounds']} of those rounds "
+                  f"({result.info['interior_message']})")
         print(f"solve time:        {result.solve_time_s:.4f} s")
         print(f"coupling residual: {result.coupling_residual:.3e}")
         if result.message:
