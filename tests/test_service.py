@@ -15,7 +15,7 @@ import pytest
 
 from agents.qp.server import AgentServer
 from coordinator.client import Client, ServiceError
-from coordinator.parametric import solve_parametric
+from coordinator.parametric import ParametricSettings, solve_parametric
 from coordinator.service import CoordinatorService
 from coordinator.transport import InProcessTransport
 from plants.random_qp import random_problem
@@ -183,6 +183,17 @@ def test_hold_submit_update_status_then_sigint(procs, tmp_path):
     path = tmp_path / "p.json"
     save_problem(problem, path)
     common = ["--deployment", deployment, "--connect", endpoint, "--json"]
+    # With the interior-point start (a setting that travels with the problem): the same
+    # rounds and multipliers as in process.
+    sub = subprocess.run(cli("submit", str(path), *common, "--cold-start", "interior_point"),
+                         capture_output=True, timeout=60, env=procs_env(), cwd=str(root()))
+    assert sub.returncode == 0, sub.stderr.decode()
+    interior = solve_parametric(InProcessTransport(problem), problem.n,
+                                ParametricSettings(cold_start="interior_point"))
+    got = json.loads(sub.stdout)
+    assert got["interior_start"]["rounds"] == interior.info["interior_rounds"] >= 1
+    assert got["iterations"] == interior.iterations
+    np.testing.assert_allclose(got["lambda"], interior.lam, rtol=0, atol=1e-9)
     sub = subprocess.run(cli("submit", str(path), *common), capture_output=True, timeout=60,
                          env=procs_env(), cwd=str(root()))
     assert sub.returncode == 0, sub.stderr.decode()
@@ -204,7 +215,7 @@ def test_hold_submit_update_status_then_sigint(procs, tmp_path):
                         env=procs_env(), cwd=str(root()))
     assert st.returncode == 0, st.stderr.decode()
     status = json.loads(st.stdout)
-    assert status["solves"] == 3 and len(status["agents"]) == 3
+    assert status["solves"] == 4 and len(status["agents"]) == 3
 
     # Updates the coordinator refuses are the input's fault: exit 2, with the field.
     for fields, needle in (({"f": [1.0]}, "shape"), ({"f": [1e308] * len(f_new)}, "1e+20")):

@@ -141,7 +141,10 @@ def _submit(args: argparse.Namespace) -> int:
                 print(json.dumps(st.model_dump(mode="json")) if args.json else _status_text(st))
                 return 0
             if problem is not None:
-                result = client.solve(problem, agents=args.agents,
+                from coordinator.parametric import ParametricSettings
+
+                settings = ParametricSettings(cold_start=args.cold_start)
+                result = client.solve(problem, settings, agents=args.agents,
                                       discover_timeout_s=args.discover_timeout)
             else:
                 result = client.update(updates, None if n is None else np.asarray(n, float),
@@ -242,6 +245,9 @@ def register(subparsers: Any) -> None:
                    help="How long the coordinator waits for agents (default 30 s).")
     p.add_argument("--timeout", type=positive_seconds, default=600.0, metavar="SECONDS",
                    help="Deadline of the request (default 600 s).")
+    p.add_argument("--cold-start", choices=("none", "interior_point"), default="none",
+                   help="Start of a submitted problem's solve: exact Newton steps from zeros "
+                        "(default) or the distributed interior-point method first.")
     p.add_argument("--json", action="store_true", help="Print JSON.")
     add_zenoh_arguments(p)
     p.set_defaults(func=guard("submit", _submit))
