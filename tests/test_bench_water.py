@@ -44,6 +44,9 @@ def test_dwn3_closed_loop_report(capsys, tmp_path):
     assert "model" in report["notes"]["critical_path_time_s"]
     param = report["methods"]["parametric"]
     assert param["status"] == {"optimal": 3}
+    # The cold step starts with the interior-point method, the warm ones do not.
+    interior = param["per_step"]["interior_rounds"]
+    assert interior[0] >= 1 and not any(interior[1:])
     assert param["mean_effective_iterations"] <= param["mean_iterations"]
     assert param["max_flow_diff"] <= 1e-4 * report["flow_range"]
     # L-BFGS stops at the report's criterion: max flow error below 0.01 m3/h.
@@ -59,6 +62,15 @@ def test_dwn3_closed_loop_report(capsys, tmp_path):
         assert log[-1]["residual"] <= 1e-6 * report["flow_range"]
     assert {p.name for p in tmp_path.iterdir()} >= {"flows.png", "iterations_time.png",
                                                     "newton_convergence.png"}
+
+
+def test_the_table_says_how_the_cold_step_started(capsys):
+    args = ["bench", "water", "--network", "dwn3", "--horizon", "6", "--steps", "1",
+            "--workers", "1", "--methods", "parametric", "--no-progress"]
+    assert main(args) == 0
+    assert "of them the interior-point start" in capsys.readouterr().out
+    assert main([*args, "--cold-start", "none"]) == 0
+    assert "interior-point start" not in capsys.readouterr().out
 
 
 def test_multipliers_shift_by_one_hour():

@@ -731,6 +731,13 @@ def _format_table(report: dict[str, Any]) -> str:
             f"{row['status']}"
         )
     lines.append(f"* critical path: {CRITICAL_PATH_NOTE}")
+    per_step = report["methods"].get("parametric", {}).get("per_step", {})
+    if per_step.get("interior_rounds") and per_step["interior_rounds"][0]:
+        lines.append(
+            f"parametric step 1: {int(per_step['iterations'][0])} rounds, "
+            f"{int(per_step['interior_rounds'][0])} of them the interior-point start "
+            "(--cold-start none: exact Newton steps from zeros)"
+        )
     lines.append(
         f"flow range {report['flow_range']:.4g} m3/h; warm eff.: mean over steps 2.. "
         "(warm-started from the shifted multipliers)"
