@@ -94,8 +94,6 @@ class SchurBlock:
     cost: float
     primal_step: float
     dual_step: float
-    #: Rounds count the agents that changed something; an iteration changes every agent.
-    changes: int = 1
 
 
 def _fraction_to_boundary(v: np.ndarray, dv: np.ndarray) -> float:
@@ -185,25 +183,25 @@ class InteriorPointIterate:
         )
         return rd, re, rp, residual
 
-    def _solve(self, g: np.ndarray, coupling: bool) -> np.ndarray:
+    def _solve(self, g: np.ndarray, coupling: bool) -> tuple[np.ndarray, float]:
         """Factorize at the current iterate and solve for the direction's parts: the base,
-        the unit centring target and (with ``coupling``) one column per coupling row."""
+        the unit centring target and (with ``coupling``) one column per coupling row;
+        also the largest relative residual of the iterate."""
         s, z, p = self.s, self.z, self._p
-        rd, re, rp, _ = self._residuals(g)
+        rd, re, rp, residual = self._residuals(g)
         D = z / s
         lu = self._factor(D)
         # Direction for target mu: rhs = base + mu * unit - [M' dlam; 0].
         base = np.concatenate([-rd - self.AT @ (z * rp / s - z), -re])
         unit = np.concatenate([-self.AT @ (1.0 / s), np.zeros(p)])
         rhs = np.column_stack([base, unit])
-        t = self._MT.shape[1]
         if coupling:
-            sol = lu.solve(np.column_stack([rhs, np.vstack([self._MT, np.zeros((p, t))])]))
-        else:
-            # Local centring: the multipliers stay, no coupling columns to solve for.
-            sol = np.column_stack([lu.solve(rhs), np.zeros((rhs.shape[0], t))])
+            coupling_columns = np.vstack([self._MT, np.zeros((p, self._MT.shape[1]))])
+            rhs = np.column_stack([rhs, coupling_columns])
+        # Without the coupling columns (local centring) the multipliers cannot move.
+        sol = lu.solve(rhs)
         self._cache = (sol, rp, D)
-        return sol
+        return sol, residual
 
     def _factor(self, D: np.ndarray) -> spla.SuperLU:
         Kxx = (self.H + self.AT @ sp.diags(D) @ self.A).tocsc()
@@ -225,8 +223,8 @@ class InteriorPointIterate:
             See :class:`SchurBlock`.
         """
         x = self.x
-        residual = self._residuals(g)[3]
-        X = self._solve(g, coupling=True)[: self.n]
+        sol, residual = self._solve(g, coupling=True)
+        X = sol[: self.n]
         hessian = np.asarray(self.M @ X[:, 2:])
         hessian = 0.5 * (hessian + hessian.T)
         cost = float(0.5 * x @ (self.H @ x) + g @ x)
@@ -252,7 +250,9 @@ class InteriorPointIterate:
             raise RuntimeError("step before block")
         sol, rp, D = self._cache
         self._cache = None
-        full = sol[:, 0] + mu * sol[:, 1] - sol[:, 2:] @ dlam
+        full = sol[:, 0] + mu * sol[:, 1]
+        if sol.shape[1] > 2:
+            full -= sol[:, 2:] @ dlam
         dx, dy = full[: self.n], full[self.n :]
         s, z = self.s, self.z
         Adx = self.A @ dx
