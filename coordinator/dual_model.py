@@ -23,8 +23,8 @@ import scipy.sparse.linalg as spla
 
 from agents.qp.piece import DualPiece, DualTrace
 
-__all__ = ["SPARSE_THRESHOLD", "DualModel", "LineSearch", "diagonal_positions", "flat_rows",
-           "newton_direction"]
+__all__ = ["SPARSE_THRESHOLD", "DualModel", "HessianPattern", "LineSearch", "diagonal_positions",
+           "flat_rows", "hessian_pattern", "newton_direction"]
 
 #: Above this many coupling rows the dual Hessian is assembled and factorized sparse.
 SPARSE_THRESHOLD = 300
@@ -80,7 +80,7 @@ class DualModel:
         self.grad: dict[str, np.ndarray] = {}
         self.value: dict[str, float] = {}
         self.regularized: dict[str, bool] = {}
-        self._pattern = _hessian_pattern(self.rows, self.k) if self.k > SPARSE_THRESHOLD \
+        self._pattern = hessian_pattern(self.rows, self.k) if self.k > SPARSE_THRESHOLD \
             else None
         #: The values of all agents' blocks, raveled in order (see :meth:`negative_hessian`).
         self._values: np.ndarray | None = None
@@ -270,23 +270,24 @@ def _first_zero(grid: np.ndarray, slope: np.ndarray, default: float) -> float:
     return min(max(t, float(t_lo)), float(t_hi))
 
 
-#: Largest ``k * k`` for which :class:`_HessianPattern` marks entries in a dense mask.
+#: Largest ``k * k`` for which :class:`HessianPattern` marks entries in a dense mask.
 _MASK_ENTRIES = 1 << 24
 #: Patterns kept for the next solves (an MPC loop solves with the same rows every step).
 _PATTERN_CACHE_SIZE = 4
-_pattern_cache: OrderedDict[tuple, _HessianPattern] = OrderedDict()
+_pattern_cache: OrderedDict[tuple, HessianPattern] = OrderedDict()
 _pattern_lock = threading.Lock()
 
 
-def _hessian_pattern(rows: Mapping[str, np.ndarray], k: int) -> _HessianPattern:
-    """The :class:`_HessianPattern` of ``rows``, built once for the same rows."""
+def hessian_pattern(rows: Mapping[str, np.ndarray], k: int) -> HessianPattern:
+    """The :class:`HessianPattern` of ``rows``, built once for the same rows (the dual
+    model's Newton systems and the interior-point start's reduced systems)."""
     key = (k, tuple((name, r.tobytes()) for name, r in rows.items()))
     with _pattern_lock:  # coordinators of one process may solve in several threads
         pattern = _pattern_cache.get(key)
         if pattern is not None:
             _pattern_cache.move_to_end(key)
             return pattern
-    pattern = _HessianPattern(rows, k)
+    pattern = HessianPattern(rows, k)
     with _pattern_lock:
         _pattern_cache[key] = pattern
         while len(_pattern_cache) > _PATTERN_CACHE_SIZE:
@@ -294,7 +295,7 @@ def _hessian_pattern(rows: Mapping[str, np.ndarray], k: int) -> _HessianPattern:
     return pattern
 
 
-class _HessianPattern:
+class HessianPattern:
     """The fixed sparsity of ``-sum_i Q_i``: the union of the blocks ``rows_i x rows_i``.
 
     Every agent's block lands on precomputed positions of one CSC data array, so

@@ -24,6 +24,7 @@ import scipy.sparse.linalg as spla
 
 from agents.qp.errors import AgentError
 from agents.qp.interior_point import SchurBlock
+from coordinator.dual_model import hessian_pattern
 
 __all__ = ["InteriorStart", "centring_target", "interior_point_start", "reduced_direction"]
 
@@ -68,14 +69,22 @@ class InteriorStart:
     agent_wall_s: float = 0.0
 
 
-def centring_target(blocks: Mapping[str, SchurBlock], centring: float) -> float:
-    """``centring`` times the mean complementarity product of all agents (0 without pairs)."""
+def centring_target(blocks: Mapping[str, SchurBlock], centring: float, tol: float) -> float:
+    """``centring`` times the mean complementarity product of all agents (0 without pairs).
+
+    Below a tenth of the tolerated gap (``tol`` times the total cost) the target stays
+    put: the steps then only remove the residuals (pushed further, the products reached
+    1e-24 and the barrier systems broke down before the rounding of the residuals did).
+    """
     pairs = sum(b.pairs for b in blocks.values())
-    return centring * sum(b.gap for b in blocks.values()) / pairs if pairs else 0.0
+    if not pairs:
+        return 0.0
+    floor = 0.1 * tol * (1.0 + sum(abs(b.cost) for b in blocks.values()))
+    return max(centring * sum(b.gap for b in blocks.values()), floor) / pairs
 
 
-def reduced_direction(blocks: Mapping[str, SchurBlock], n: np.ndarray, lam: np.ndarray,
-                      mu: float) -> np.ndarray:
+def reduced_direction(blocks: Mapping[str, SchurBlock], rows: Mapping[str, np.ndarray],
+                      n: np.ndarray, lam: np.ndarray, mu: float) -> np.ndarray:
     """The multipliers' Newton direction from the agents' blocks.
 
     Agent ``i``'s direction for a change ``D`` of its multipliers, counted from its
@@ -87,6 +96,8 @@ def reduced_direction(blocks: Mapping[str, SchurBlock], n: np.ndarray, lam: np.n
     ----------
     blocks : mapping of str to SchurBlock
         Every agent's block.
+    rows : mapping of str to int ndarray
+        Every agent's coupling rows (the order of the summed pattern).
     n : (k,) ndarray
         Coupling right-hand side.
     lam : (k,) ndarray
@@ -102,17 +113,12 @@ def reduced_direction(blocks: Mapping[str, SchurBlock], n: np.ndarray, lam: np.n
     """
     k = n.shape[0]
     rhs = -np.asarray(n, dtype=float).copy()
-    rows_i, cols_i, vals = [], [], []
     for b in blocks.values():
-        r = np.asarray(b.rows, dtype=np.int64)
+        r = b.rows
         rhs[r] += b.coupling + b.shift + mu * b.centring - b.hessian @ (lam[r] - b.lam)
-        rows_i.append(np.repeat(r, r.size))
-        cols_i.append(np.tile(r, r.size))
-        vals.append(np.asarray(b.hessian).ravel())
-    S = sp.coo_matrix((np.concatenate(vals) if vals else np.zeros(0),
-                       (np.concatenate(rows_i) if rows_i else np.zeros(0, np.int64),
-                        np.concatenate(cols_i) if cols_i else np.zeros(0, np.int64))),
-                      shape=(k, k)).tocsc()
+    # The blocks summed on the fixed pattern of the rows, as the dual model sums pieces.
+    S = hessian_pattern(rows, k).assemble(
+        np.concatenate([blocks[name].hessian.ravel() for name in rows]))
     diag = S.diagonal()
     scale = float(np.max(diag, initial=0.0))
     flat = diag <= 1e-14 * scale if scale > 0 else np.ones(k, dtype=bool)
@@ -225,13 +231,8 @@ def interior_point_start(
         if rounds >= max_rounds:
             coordinator_s += time.perf_counter() - t1
             return give_up(f"not converged in {rounds} rounds")
-        # Below a tenth of the tolerated gap the centring target stays put: the steps
-        # then only remove the residuals (pushed further, the products reach 1e-24 and
-        # the barrier systems break down before the rounding of the residuals does).
-        pairs = sum(b.pairs for b in blocks.values())
-        floor = 0.1 * tol * (1.0 + sum(abs(b.cost) for b in blocks.values())) / max(pairs, 1)
-        mu = max(centring_target(blocks, centring), floor) if pairs else 0.0
-        d = reduced_direction(blocks, n, lam, mu)
+        mu = centring_target(blocks, centring, tol)
+        d = reduced_direction(blocks, rows, n, lam, mu)
         coordinator_s += time.perf_counter() - t1
         if not (np.all(np.isfinite(d))
                 and float(np.max(np.abs(lam + d), initial=0.0)) <= divergence_bound):

@@ -130,9 +130,9 @@ class ParametricSettings:
         Newton steps from the multipliers it reaches (from zeros when it does not
         converge). ``"none"`` (the default): start them at zeros. Path following
         crosses no kinks, so it pays where the exact steps cross many: on the cold
-        Barcelona-size 24 h MPC QP (nearly linear costs, 735 variables per agent) 27-31
-        rounds instead of 116 at the same time in process; on random QPs of 200
-        variables per agent (few kinks) 19 rounds instead of 11.
+        Barcelona-size 24 h MPC QP (nearly linear costs, 735 variables per agent) 26
+        rounds instead of 116 at about the same time in process; on random QPs of 200
+        variables per agent (few kinks) 16 rounds instead of 11 at 3 times the time.
     interior_max_rounds : int
         Rounds of the interior-point start at most.
     interior_tol : float
