@@ -50,8 +50,8 @@ class ParametricSettings:
     max_iterations : int
         Maximum coordination rounds (piece and ray requests).
     gradient_tol : float
-        Coupling residual, relative to ``1 + max|n|`` plus the size of the summed
-        terms, accepted as zero (rounding level).
+        Coupling residual, relative to ``max|n|`` plus the size of the summed terms,
+        accepted as zero (rounding level).
     hessian_reg, max_hessian_reg : float
         Floor and ceiling of the relative damping of the dual Hessian; in between
         it equals the scaled coupling residual.
@@ -117,6 +117,20 @@ class ParametricSettings:
         damped step crawls there: on EPANET Net6 (24 h) three such rows kept the
         residual at 2.4e3 for 500 full steps, each moving them by 0.07, and a
         combination of curved rows did the same at 5e2.
+    linear_ray_slope : float
+        Once the damping of the rows without curvature is at its floor
+        (``max_damping_shrink``), a ray that crossed no kink up to the full Newton
+        step and has the summed slope there still at least this part of its initial
+        slope (the dual linear along it) is lengthened, its end doubled in one more
+        round each time, up to the reach of ``max_trial_ratio``; 0 never lengthens.
+        Coupling rows in units 1e-3 to 1e3 apart made such rays gain their initial
+        slope for hundreds of rounds: lengthened, 3 of 8 such instances that had no
+        optimum in 300 rounds took 50-87, and of 1,600 solves of scaled hunt instances
+        5 ended without an optimum in 500 rounds instead of 7; 150 random instances of
+        every family took 1,881 rounds either way, the Barcelona-size 24 h loop the
+        same rounds.
+        Lengthened before the damping's floor, an instance of Hessians times 1e-6
+        took more than 500 rounds instead of 38.
     undamped_after_kinks : int
         After a full Newton step (``t = 1``) that crossed at most this many kinks,
         the next direction's curved rows get only ``hessian_reg``, not the damping
@@ -161,6 +175,7 @@ class ParametricSettings:
     flat_damping: float = 0.0
     damping_shrink: float = 4.0
     max_damping_shrink: float = 1e4
+    linear_ray_slope: float = 0.99
     undamped_after_kinks: int = 3
     cold_start: str = "none"
     interior_max_rounds: int = 60
@@ -257,7 +272,11 @@ class ParametricCoordinator:
         self.model = DualModel(transport.rows, n)
         self.n = self.model.n
         self.progress = progress
-        self._grad_scale = 1.0 + float(np.max(np.abs(self.n), initial=0.0))
+        # The stopping tests are relative to the coupling's own magnitude (no ``1 +``):
+        # coupling rows in units of 1e-3 then take the same steps as in units of 1, where
+        # a floor of 1 left their coupling 1e-7 loose and the proximal centres of singular
+        # agents moving by that much every round (2 of 300 scaled hunt instances).
+        self._n_scale = float(np.max(np.abs(self.n), initial=0.0))
         self._commit: float | None = None
         self._trace_limit = self.settings.max_trace_changes or None
         self._radius: float | None = None
@@ -273,13 +292,20 @@ class ParametricCoordinator:
 
     # -- rounds ------------------------------------------------------------------------------
 
-    def _round(self, method: str, args: dict[str, tuple], counters: _Counters) -> dict[str, Any]:
+    def _call(self, method: str, args: dict[str, tuple], counters: _Counters) -> dict[str, Any]:
+        """One round to the agents: the round limit checked, the round and its wall time
+        counted (also when an agent fails)."""
         if counters.rounds >= self.settings.max_iterations:
             raise _IterationLimitError
         t0 = time.perf_counter()
-        replies = self.transport.call(method, args)
-        counters.agent_wall_s += time.perf_counter() - t0
-        counters.rounds += 1
+        try:
+            return self.transport.call(method, args)
+        finally:
+            counters.agent_wall_s += time.perf_counter() - t0
+            counters.rounds += 1
+
+    def _round(self, method: str, args: dict[str, tuple], counters: _Counters) -> dict[str, Any]:
+        replies = self._call(method, args, counters)
         changed = sum(1 for r in replies.values() if r.changes > 0)
         counters.agent_answers += len(replies)
         counters.served += len(replies) - changed
@@ -303,12 +329,7 @@ class ParametricCoordinator:
 
     def _interior_round(self, method: str, args: dict[str, tuple],
                         counters: _Counters) -> dict[str, Any]:
-        if counters.rounds >= self.settings.max_iterations:
-            raise _IterationLimitError
-        try:
-            replies = self.transport.call(method, args)
-        finally:
-            counters.rounds += 1
+        replies = self._call(method, args, counters)
         # Every agent solves a barrier KKT system: a round is one effective iteration.
         counters.agent_answers += len(replies)
         self._count_solves(len(replies), counters)
@@ -321,7 +342,6 @@ class ParametricCoordinator:
             self.model.rows, self.n, lam, s.interior_max_rounds, s.interior_tol,
             s.interior_centring, s.divergence_bound)
         counters.coordinator_time_s += start.coordinator_time_s
-        counters.agent_wall_s += start.agent_wall_s
         return start
 
     # -- Newton loop -------------------------------------------------------------------------
@@ -336,7 +356,7 @@ class ParametricCoordinator:
             t0 = time.perf_counter()
             grad = model.gradient()
             residual = float(np.max(np.abs(grad), initial=0.0))
-            scale = self._grad_scale + model.term_scale()
+            scale = self._n_scale + model.term_scale()
             value = model.dual_value(lam)
             counters.trace.append({"iteration": counters.rounds, "dual": value,
                                    "residual": residual})
@@ -358,7 +378,10 @@ class ParametricCoordinator:
                 self._certify_infeasible(lam, grad, counters)
                 t0 = time.perf_counter()
             neg_hess = model.negative_hessian()
-            reg = min(s.max_hessian_reg, max(s.hessian_reg, residual / scale))
+            # The damping keeps the floor of 1 that the stopping test dropped: without it
+            # the Barcelona-size 24 h loop took 5.40 effective iterations per warm step
+            # instead of 5.30 (the same rounds).
+            reg = min(s.max_hessian_reg, max(s.hessian_reg, residual / (1.0 + scale)))
             # After a full Newton step across at most a few kinks the pieces' quadratic
             # model held along nearly all of it: the damping of the curved rows, which
             # follows the residual, would only cost a last polishing step.
@@ -406,6 +429,22 @@ class ParametricCoordinator:
                 if longer is None:
                     break
                 traces = longer
+                search = model.line_search(d, traces)
+            while (s.linear_ray_slope > 0 and budget is not None and not search.bounded
+                   and self._shrink >= s.max_damping_shrink
+                   and search.breakpoints == 0 and search.t_limit >= t_end * (1 - 1e-12)
+                   and float(model.slope_bound(d, traces, np.array([t_end]))[0])
+                   >= s.linear_ray_slope * search.slope0):
+                # Linear up to the ray's end: the maximizer lies further on.
+                longer_end = min(2.0 * t_end, reach / d_norm)
+                if not longer_end > t_end:
+                    break
+                counters.coordinator_time_s += time.perf_counter() - t0
+                longer = self._extend(d, longer_end, traces, search.t_limit, budget, counters)
+                t0 = time.perf_counter()
+                if longer is None:
+                    break
+                traces, t_end = longer, longer_end
                 search = model.line_search(d, traces)
             counters.breakpoints += search.breakpoints
             if s.max_trace_changes:
@@ -522,13 +561,15 @@ class ParametricCoordinator:
         return reports
 
     def _exact_residual(self, reports: dict[str, PrimalReport]) -> tuple[float, float]:
+        """Coupling residual of the agents' solutions and the magnitude of the coupling
+        (``max|n|`` plus the largest summed ``|M_i x_i|`` of a row)."""
         coupling = -self.n.copy()
         scale = np.zeros(self.model.k)
         for name, rep in reports.items():
             coupling[self.model.rows[name]] += rep.coupling
             scale[self.model.rows[name]] += np.abs(rep.coupling)
         return float(np.max(np.abs(coupling), initial=0.0)), \
-            self._grad_scale + float(np.max(scale, initial=0.0))
+            self._n_scale + float(np.max(scale, initial=0.0))
 
     # -- public entry ------------------------------------------------------------------------
 
@@ -690,7 +731,7 @@ class ParametricCoordinator:
             info["certificate"] = {
                 "coupling_residual": result.coupling_residual,
                 # relative to 1 + max|n| + the largest summed |M_i x_i| of a row
-                "coupling_residual_scaled": residual / scale,
+                "coupling_residual_scaled": residual / (1.0 + scale),
                 "duality_gap": float(objective - counters.dual_value),
                 "kkt_residual": max(max(rep.kkt_residual for rep in reports.values()),
                                     result.coupling_residual),

@@ -248,6 +248,35 @@ def test_linearly_converging_proximal_rounds_are_extrapolated(subsystems, size, 
     assert result.info["proximal_rounds"] <= 20
 
 
+def _coupling_in_units(problem, factor):
+    return CoupledProblem([dataclasses.replace(s, M=as_dense(s.M) * factor)
+                           for s in problem.subproblems], problem.n * factor, problem.meta)
+
+
+@given(
+    subsystems=st.integers(2, 6),
+    size=st.integers(4, 20),
+    coupling=st.integers(1, 9),
+    seed=st.integers(0, 100_000),
+    kind=st.sampled_from(FEASIBLE_KINDS),
+    factor=st.sampled_from([1e-3, 1e3]),
+)
+# With the stopping tests relative to 1 + max|n|, coupling rows in units of 1e-3 were 1e-7
+# loose and a singular agent's proximal centre moved by 1.5e-7 every round: 100 rounds,
+# "did not settle" (a scaled bug hunt).
+@example(subsystems=4, size=19, coupling=8, seed=55349, kind="zero_hessian", factor=1e-3)
+def test_coupling_rows_in_other_units_are_solved_as_tightly(subsystems, size, coupling, seed,
+                                                             kind, factor):
+    problem = _coupling_in_units(random_problem(subsystems, size, coupling, seed=seed,
+                                                kind=kind), factor)
+    result = _solve(problem)
+    assert_matches(result, oracle(problem), compare_x=False)
+    terms = [sub.M @ x for sub, x in zip(problem.subproblems, result.x, strict=True)]
+    magnitude = np.max(np.abs(problem.n)) + np.max(sum(np.abs(t) for t in terms))
+    # Relative to the coupling's own magnitude: a floor of 1 would hide rows in small units.
+    assert np.max(np.abs(sum(terms) - problem.n)) <= 1e-9 * magnitude
+
+
 def _hessians_scaled(problem, factor):
     return CoupledProblem([dataclasses.replace(s, H=s.H * factor) for s in problem.subproblems],
                           problem.n)
@@ -355,6 +384,21 @@ def test_a_solve_cut_short_returns_the_multipliers_it_reached():
     assert result.status == "max_iterations", result.message
     assert np.any(result.lam != 0.0)
     assert np.linalg.norm(result.lam - reference.lam) < np.linalg.norm(reference.lam)
+
+
+def test_a_ray_along_which_the_dual_stays_linear_is_lengthened():
+    # Coupling rows in units 1e-3 to 1e3 apart: with the flat rows' damping at its floor
+    # the full Newton steps gained their initial slope (the dual linear to the ray's end)
+    # for 300 rounds, far short of the optimum.
+    problem = random_problem(6, 5, 8, seed=191, kind="psd")
+    factors = 10 ** np.random.default_rng(191).uniform(-3, 3, size=problem.n.size)
+    problem = CoupledProblem([dataclasses.replace(s, M=factors[:, None] * as_dense(s.M))
+                              for s in problem.subproblems], problem.n * factors)
+    reference = solve_centralized(problem, "clarabel", tol=1e-10)
+    result = _solve(problem)
+    assert reference.status == "optimal" and result.status == "optimal", result.message
+    assert abs(result.objective - reference.objective) <= 1e-7 * (1 + abs(reference.objective))
+    assert result.iterations <= 150
 
 
 @pytest.mark.parametrize(("kind", "subsystems", "size", "coupling", "seed", "stiff"),
