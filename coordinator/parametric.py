@@ -117,6 +117,16 @@ class ParametricSettings:
         damped step crawls there: on EPANET Net6 (24 h) three such rows kept the
         residual at 2.4e3 for 500 full steps, each moving them by 0.07, and a
         combination of curved rows did the same at 5e2.
+    gap_tol : float
+        Largest duality gap ``sum_j |lambda_j r_j|`` of the agents' solutions (``r``
+        the coupling residual), relative to the size of the Lagrangian's terms
+        (``sum_i |J_i(x_i)|`` plus ``sum_j |lambda_j|`` times row ``j``'s scale), with
+        which a solve of positive definite agents ends optimal. Above it the Newton
+        steps go on with ``gradient_tol`` a thousandth as large (at most
+        ``max_resyncs`` times): the stopping test judges every row against the largest
+        row's scale, and a row in units 1e5 times smaller stayed 2e-6 loose of its own,
+        the objective 1.6e-6 off (the gap 1.3e-7 of the terms; the Barcelona-size 24 h
+        QP ends at 2.6e-12 from zeros, 1.2e-14 after the interior-point start).
     linear_ray_slope : float
         Once the damping of the rows without curvature is at its floor
         (``max_damping_shrink``), a ray that crossed no kink up to the full Newton
@@ -172,6 +182,7 @@ class ParametricSettings:
     prox_tol: float = 1e-8
     divergence_bound: float = 1e12
     max_resyncs: int = 3
+    gap_tol: float = 1e-9
     flat_damping: float = 0.0
     damping_shrink: float = 4.0
     max_damping_shrink: float = 1e4
@@ -277,6 +288,7 @@ class ParametricCoordinator:
         # a floor of 1 left their coupling 1e-7 loose and the proximal centres of singular
         # agents moving by that much every round (2 of 300 scaled hunt instances).
         self._n_scale = float(np.max(np.abs(self.n), initial=0.0))
+        self._tol_factor = 1.0
         self._commit: float | None = None
         self._trace_limit = self.settings.max_trace_changes or None
         self._radius: float | None = None
@@ -363,7 +375,7 @@ class ParametricCoordinator:
             if self.progress is not None:
                 self.progress({"iteration": counters.rounds, "dual": value,
                                "residual": residual, "effective": counters.effective})
-            if residual <= s.gradient_tol * scale:
+            if residual <= s.gradient_tol * self._tol_factor * scale:
                 counters.coordinator_time_s += time.perf_counter() - t0
                 # The claim of the method: the last step is the undamped Newton step.
                 counters.termination = ("exact_newton_step" if last_full_newton
@@ -431,7 +443,7 @@ class ParametricCoordinator:
                 traces = longer
                 search = model.line_search(d, traces)
             while (s.linear_ray_slope > 0 and budget is not None and not search.bounded
-                   and self._shrink >= s.max_damping_shrink
+                   and self._shrink >= s.max_damping_shrink and search.slope0 > 0.0
                    and search.breakpoints == 0 and search.t_limit >= t_end * (1 - 1e-12)
                    and float(model.slope_bound(d, traces, np.array([t_end]))[0])
                    >= s.linear_ray_slope * search.slope0):
@@ -560,6 +572,20 @@ class ParametricCoordinator:
         self._commit = None
         return reports
 
+    def _relative_gap(self, lam: np.ndarray, reports: dict[str, PrimalReport]) -> float:
+        """``sum_j |lambda_j r_j|`` of the agents' solutions over the size of the
+        Lagrangian's terms (see ``ParametricSettings.gap_tol``); invariant to the units of
+        the coupling rows, unlike the coupling residual."""
+        coupling = -self.n.copy()
+        rows = np.abs(self.n)
+        for name, rep in reports.items():
+            coupling[self.model.rows[name]] += rep.coupling
+            rows[self.model.rows[name]] += np.abs(rep.coupling)
+        size = sum(abs(rep.objective) for rep in reports.values()) \
+            + float(np.abs(lam) @ rows)
+        gap = float(np.abs(lam) @ np.abs(coupling))
+        return gap / size if size > 0.0 else gap
+
     def _exact_residual(self, reports: dict[str, PrimalReport]) -> tuple[float, float]:
         """Coupling residual of the agents' solutions and the magnitude of the coupling
         (``max|n|`` plus the largest summed ``|M_i x_i|`` of a row)."""
@@ -590,7 +616,8 @@ class ParametricCoordinator:
         self._reached = None
         lam = np.zeros(self.model.k) if lam0 is None else np.asarray(lam0, dtype=float).copy()
         reports: dict[str, PrimalReport] = {}
-        prox_rounds = resyncs = 0
+        prox_rounds = resyncs = tightenings = 0
+        self._tol_factor = 1.0
         ray: list[dict[str, PrimalReport]] = []
         self._interior = None
         try:
@@ -622,14 +649,29 @@ class ParametricCoordinator:
                             "not at rounding level after fresh pieces")
                     self._pieces(lam, counters)
                     continue
-                if not regularized:
-                    break
-                moves = self.transport.call("recenter", {name: () for name in self.names})
-                x_scale = 1.0 + max(float(np.max(np.abs(r.x), initial=0.0))
-                                    for r in reports.values())
-                prox_rounds += 1
-                if max(moves.values()) <= self.settings.prox_tol * x_scale:
-                    break
+                settled = not regularized
+                if regularized:
+                    moves = self.transport.call("recenter", {name: () for name in self.names})
+                    x_scale = 1.0 + max(float(np.max(np.abs(r.x), initial=0.0))
+                                        for r in reports.values())
+                    prox_rounds += 1
+                    settled = max(moves.values()) <= self.settings.prox_tol * x_scale
+                if settled:
+                    gap = self._relative_gap(lam, reports)
+                    if gap <= self.settings.gap_tol:
+                        break
+                    tightenings += 1
+                    if tightenings > self.settings.max_resyncs:
+                        return self._finish(
+                            "max_iterations", lam, reports, counters, start,
+                            f"the duality gap of the agents' solutions ({gap:.1e} of the "
+                            "Lagrangian's terms) is not at rounding level with the coupling "
+                            f"residual at {self._tol_factor:.0e} of the tolerance")
+                    self._tol_factor *= 1e-3
+                    if regularized:
+                        self.model.clear()
+                    self._pieces(lam, counters)
+                    continue
                 ray.append(reports)
                 if self._is_unbounded_ray(ray[-3:]):
                     result = self._finish(
@@ -664,6 +706,7 @@ class ParametricCoordinator:
         result = self._finish("optimal", lam, reports, counters, start, "")
         result.info["proximal_rounds"] = prox_rounds
         result.info["resyncs"] = resyncs
+        result.info["tightenings"] = tightenings
         return result
 
     def _is_unbounded_ray(self, rounds: list[dict[str, PrimalReport]]) -> bool:

@@ -386,14 +386,31 @@ def test_a_solve_cut_short_returns_the_multipliers_it_reached():
     assert np.linalg.norm(result.lam - reference.lam) < np.linalg.norm(reference.lam)
 
 
+def _rows_in_units(problem, seed):
+    factors = 10 ** np.random.default_rng(seed).uniform(-3, 3, size=problem.n.size)
+    return CoupledProblem([dataclasses.replace(s, M=factors[:, None] * as_dense(s.M))
+                           for s in problem.subproblems], problem.n * factors)
+
+
+@pytest.mark.parametrize(("kind", "subsystems", "size", "coupling", "seed"),
+                         [("licq", 4, 7, 7, 455), ("mixed", 6, 6, 7, 486)])
+def test_rows_in_units_far_apart_end_at_the_optimum(kind, subsystems, size, coupling, seed):
+    # Coupling rows in units up to 1e6 apart: judged against the largest row, the smallest
+    # stayed loose in its own units and the solve said "optimal" 7.3e-6 and 8.5e-6 above
+    # the optimum (the duality gap of its solutions says so, whatever the units).
+    problem = _rows_in_units(random_problem(subsystems, size, coupling, seed=seed, kind=kind),
+                             seed)
+    reference = solve_centralized(problem, "clarabel", tol=1e-10)
+    result = _solve(problem)
+    assert reference.status == "optimal" and result.status == "optimal", result.message
+    assert abs(result.objective - reference.objective) <= 1e-8 * (1 + abs(reference.objective))
+
+
 def test_a_ray_along_which_the_dual_stays_linear_is_lengthened():
     # Coupling rows in units 1e-3 to 1e3 apart: with the flat rows' damping at its floor
     # the full Newton steps gained their initial slope (the dual linear to the ray's end)
     # for 300 rounds, far short of the optimum.
-    problem = random_problem(6, 5, 8, seed=191, kind="psd")
-    factors = 10 ** np.random.default_rng(191).uniform(-3, 3, size=problem.n.size)
-    problem = CoupledProblem([dataclasses.replace(s, M=factors[:, None] * as_dense(s.M))
-                              for s in problem.subproblems], problem.n * factors)
+    problem = _rows_in_units(random_problem(6, 5, 8, seed=191, kind="psd"), 191)
     reference = solve_centralized(problem, "clarabel", tol=1e-10)
     result = _solve(problem)
     assert reference.status == "optimal" and result.status == "optimal", result.message
