@@ -572,30 +572,32 @@ class ParametricCoordinator:
         self._commit = None
         return reports
 
+    def _coupling_rows(self, reports: dict[str, PrimalReport]) -> tuple[np.ndarray, np.ndarray]:
+        """Per coupling row, the residual ``sum_i M_i x_i - n`` of the agents' solutions and
+        the summed ``|M_i x_i|`` of its terms."""
+        coupling = -self.n.copy()
+        terms = np.zeros(self.model.k)
+        for name, rep in reports.items():
+            coupling[self.model.rows[name]] += rep.coupling
+            terms[self.model.rows[name]] += np.abs(rep.coupling)
+        return coupling, terms
+
     def _relative_gap(self, lam: np.ndarray, reports: dict[str, PrimalReport]) -> float:
         """``sum_j |lambda_j r_j|`` of the agents' solutions over the size of the
         Lagrangian's terms (see ``ParametricSettings.gap_tol``); invariant to the units of
         the coupling rows, unlike the coupling residual."""
-        coupling = -self.n.copy()
-        rows = np.abs(self.n)
-        for name, rep in reports.items():
-            coupling[self.model.rows[name]] += rep.coupling
-            rows[self.model.rows[name]] += np.abs(rep.coupling)
+        coupling, terms = self._coupling_rows(reports)
         size = sum(abs(rep.objective) for rep in reports.values()) \
-            + float(np.abs(lam) @ rows)
+            + float(np.abs(lam) @ (np.abs(self.n) + terms))
         gap = float(np.abs(lam) @ np.abs(coupling))
         return gap / size if size > 0.0 else gap
 
     def _exact_residual(self, reports: dict[str, PrimalReport]) -> tuple[float, float]:
         """Coupling residual of the agents' solutions and the magnitude of the coupling
         (``max|n|`` plus the largest summed ``|M_i x_i|`` of a row)."""
-        coupling = -self.n.copy()
-        scale = np.zeros(self.model.k)
-        for name, rep in reports.items():
-            coupling[self.model.rows[name]] += rep.coupling
-            scale[self.model.rows[name]] += np.abs(rep.coupling)
+        coupling, terms = self._coupling_rows(reports)
         return float(np.max(np.abs(coupling), initial=0.0)), \
-            self._n_scale + float(np.max(scale, initial=0.0))
+            self._n_scale + float(np.max(terms, initial=0.0))
 
     # -- public entry ------------------------------------------------------------------------
 
