@@ -41,9 +41,18 @@ pytestmark = pytest.mark.timeout(120)
 PROBLEMS = [(3, 6, 4, 11), (4, 8, 6, 12)]
 
 
-def _reference(problem):
+def _reference(problem, settings=None):
     rec = Recording(InProcessTransport(problem))
-    return rec, solve_parametric(rec, problem.n)
+    return rec, solve_parametric(rec, problem.n, settings)
+
+
+def _over_zenoh(zenoh_env, problem, settings=None):
+    """The same solve on the three agent processes of ``zenoh_env``, recorded."""
+    bus, deployment, _router, _procs = zenoh_env
+    transport = assign_problem(bus, deployment, problem, ["a00", "a01", "a02"],
+                               policy=RetryPolicy(timeout_s=20.0, retries=2))
+    rec = Recording(transport)
+    return rec, solve_parametric(rec, problem.n, settings), transport
 
 
 @pytest.mark.parametrize(("subs", "size", "coupling", "seed"), PROBLEMS)
@@ -221,13 +230,9 @@ def zenoh_env():
 
 @pytest.mark.parametrize(("subs", "size", "coupling", "seed"), PROBLEMS)
 def test_zenoh_processes_equal_inprocess(zenoh_env, subs, size, coupling, seed):
-    bus, deployment, _router, _procs = zenoh_env
     problem = random_problem(subs, size, coupling, seed)
     ref_rec, ref = _reference(problem)
-    transport = assign_problem(bus, deployment, problem, ["a00", "a01", "a02"],
-                               policy=RetryPolicy(timeout_s=20.0, retries=2))
-    rec = Recording(transport)
-    res = solve_parametric(rec, problem.n)
+    rec, res, transport = _over_zenoh(zenoh_env, problem)
     assert_same_solution(res, ref)
     assert_same_calls(rec, ref_rec)
     assert set(transport.placement.values()) == {"a00", "a01", "a02"}
@@ -236,15 +241,10 @@ def test_zenoh_processes_equal_inprocess(zenoh_env, subs, size, coupling, seed):
 def test_continued_rays_travel_over_the_bus(zenoh_env):
     # Rays traced one kink at first and continued on request: the same requests and the
     # same answer over Zenoh as in process.
-    bus, deployment, _router, _procs = zenoh_env
     problem = random_problem(3, 12, 6, 21, kind="weakly_active")
     settings = ParametricSettings(extend_rays=True, first_trace_changes=1)
-    ref_rec = Recording(InProcessTransport(problem))
-    ref = solve_parametric(ref_rec, problem.n, settings)
-    transport = assign_problem(bus, deployment, problem, ["a00", "a01", "a02"],
-                               policy=RetryPolicy(timeout_s=20.0, retries=2))
-    rec = Recording(transport)
-    res = solve_parametric(rec, problem.n, settings)
+    ref_rec, ref = _reference(problem, settings)
+    rec, res, _transport = _over_zenoh(zenoh_env, problem, settings)
     assert ref.info["extension_rounds"] > 0
     assert_same_solution(res, ref)
     assert_same_calls(rec, ref_rec)
@@ -253,15 +253,10 @@ def test_continued_rays_travel_over_the_bus(zenoh_env):
 def test_the_interior_point_start_travels_over_the_bus(zenoh_env):
     # Its blocks (dense Schur blocks, steps, gaps) over Zenoh: the same requests and the
     # same answer as in process.
-    bus, deployment, _router, _procs = zenoh_env
     problem = random_problem(3, 12, 6, 22, kind="generic")
     settings = ParametricSettings(cold_start="interior_point")
-    ref_rec = Recording(InProcessTransport(problem))
-    ref = solve_parametric(ref_rec, problem.n, settings)
-    transport = assign_problem(bus, deployment, problem, ["a00", "a01", "a02"],
-                               policy=RetryPolicy(timeout_s=20.0, retries=2))
-    rec = Recording(transport)
-    res = solve_parametric(rec, problem.n, settings)
+    ref_rec, ref = _reference(problem, settings)
+    rec, res, _transport = _over_zenoh(zenoh_env, problem, settings)
     assert ref.info["interior_converged"] and res.info["interior_converged"]
     assert sum(method == "interior" for method, _ in rec.calls) == ref.info["interior_rounds"]
     assert_same_solution(res, ref)
