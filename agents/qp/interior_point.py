@@ -23,6 +23,7 @@ multiplier ``z > 0``. Pure numerics.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -30,7 +31,7 @@ import scipy.sparse.linalg as spla
 
 from agents.qp.local_qp import LocalQP
 
-__all__ = ["FRACTION_TO_BOUNDARY", "InteriorPointIterate", "SchurBlock"]
+__all__ = ["FRACTION_TO_BOUNDARY", "BarrierBlock", "InteriorPointIterate", "SchurBlock"]
 
 #: Part of the distance to the boundary a step may cover (slacks and multipliers).
 FRACTION_TO_BOUNDARY = 0.995
@@ -94,6 +95,19 @@ class SchurBlock:
     cost: float
     primal_step: float
     dual_step: float
+
+
+class BarrierBlock(NamedTuple):
+    """What the factorized barrier KKT system of one iterate gives :class:`SchurBlock`
+    (the fields of the same names)."""
+
+    hessian: np.ndarray
+    shift: np.ndarray
+    centring: np.ndarray
+    coupling: np.ndarray
+    gap: float
+    residual: float
+    cost: float
 
 
 def _fraction_to_boundary(v: np.ndarray, dv: np.ndarray) -> float:
@@ -212,15 +226,13 @@ class InteriorPointIterate:
         K = sp.bmat([[Kxx, self.ET], [self.E, -delta * sp.identity(self._p)]], format="csc")
         return spla.splu(K)
 
-    def block(self, g: np.ndarray) -> tuple[np.ndarray, ...]:
+    def block(self, g: np.ndarray) -> BarrierBlock:
         """Factorize the barrier KKT system at the current iterate with linear cost ``g``.
 
         Returns
         -------
-        hessian, shift, centring, coupling : ndarray
-            See :class:`SchurBlock`.
-        gap, residual, cost : float
-            See :class:`SchurBlock`.
+        BarrierBlock
+            Its parts of :class:`SchurBlock`.
         """
         x = self.x
         sol, residual = self._solve(g, coupling=True)
@@ -228,8 +240,10 @@ class InteriorPointIterate:
         hessian = np.asarray(self.M @ X[:, 2:])
         hessian = 0.5 * (hessian + hessian.T)
         cost = float(0.5 * x @ (self.H @ x) + g @ x)
-        return (hessian, np.asarray(self.M @ X[:, 0]), np.asarray(self.M @ X[:, 1]),
-                np.asarray(self.M @ x), float(self.s @ self.z), residual, cost)
+        return BarrierBlock(hessian=hessian, shift=np.asarray(self.M @ X[:, 0]),
+                            centring=np.asarray(self.M @ X[:, 1]),
+                            coupling=np.asarray(self.M @ x), gap=float(self.s @ self.z),
+                            residual=residual, cost=cost)
 
     def step(self, dlam: np.ndarray, mu: float) -> tuple[float, float]:
         """Step along the direction for multiplier change ``dlam`` and target ``mu``.

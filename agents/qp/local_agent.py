@@ -445,19 +445,18 @@ class LocalAgent:
                 it, last = self._interior
                 primal, dual = it.step(direction, mu)
                 view = last + dual * direction
-            hessian, shift, centring, coupling, gap, residual, cost = it.block(self._g(view))
+            parts = it.block(self._g(view))
         except RuntimeError as err:  # SuperLU: the KKT matrix is singular
             self._interior = None
             raise AgentError(self.name, "solver", f"interior-point start: {err}") from err
-        if not (np.all(np.isfinite(hessian)) and np.isfinite(gap + residual + cost)):
+        if not (np.all(np.isfinite(parts.hessian))
+                and np.isfinite(parts.gap + parts.residual + parts.cost)):
             self._interior = None
             raise AgentError(self.name, "solver", "interior-point start: the iterate is not "
                              "finite")
         self._interior = (it, view)
-        return SchurBlock(agent=self.name, rows=self.rows, lam=view, hessian=hessian,
-                          shift=shift, centring=centring, coupling=coupling, gap=gap,
-                          pairs=it.pairs, residual=residual, cost=cost, primal_step=primal,
-                          dual_step=dual)
+        return SchurBlock(agent=self.name, rows=self.rows, lam=view, pairs=it.pairs,
+                          primal_step=primal, dual_step=dual, **parts._asdict())
 
     def augmented(self, target: np.ndarray, rho: float) -> DualPoint:
         """Solve ``min J(x) + rho/2 |M x - target|^2`` over the local set (for ADMM).
