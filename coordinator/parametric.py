@@ -29,7 +29,7 @@ import scipy.sparse as sp
 
 from agents.qp.errors import AgentError
 from agents.qp.piece import DualPiece, DualTrace, PrimalReport
-from coordinator.dual_model import DualModel, flat_rows, newton_direction
+from coordinator.dual_model import DualModel, LineSearch, flat_rows, newton_direction
 from coordinator.infeasibility import DivergenceWatch, farkas_certificate
 from coordinator.interior_start import InteriorStart, interior_point_start
 from coordinator.result import SolveResult
@@ -421,7 +421,8 @@ class ParametricCoordinator:
                                          + self._last_step)
             if self._radius is not None and s.radius_growth > 0:
                 reach = min(reach, self._radius)
-            t_end = min(s.t_max, reach / d_norm) if d_norm > 0 else s.t_max
+            t_reach = reach / d_norm if d_norm > 0 else s.t_max
+            t_end = min(s.t_max, t_reach)
             counters.newton_steps += 1
             counters.coordinator_time_s += time.perf_counter() - t0
             budget = self._trace_limit
@@ -434,29 +435,14 @@ class ParametricCoordinator:
                                  total - slopes[name]) for name in self.names}, counters)
             t0 = time.perf_counter()
             search = model.line_search(d, traces)
-            while lazy and not search.bounded and search.t_limit < t_end:
+            while (end := self._ray_end(d, t_end, t_reach, traces, search, lazy,
+                                        budget)) is not None:
                 counters.coordinator_time_s += time.perf_counter() - t0
-                longer = self._extend(d, t_end, traces, search.t_limit, budget, counters)
+                longer = self._extend(d, end, traces, search.t_limit, budget, counters)
                 t0 = time.perf_counter()
                 if longer is None:
                     break
-                traces = longer
-                search = model.line_search(d, traces)
-            while (s.linear_ray_slope > 0 and budget is not None and not search.bounded
-                   and self._shrink >= s.max_damping_shrink and search.slope0 > 0.0
-                   and search.breakpoints == 0 and search.t_limit >= t_end * (1 - 1e-12)
-                   and float(model.slope_bound(d, traces, np.array([t_end]))[0])
-                   >= s.linear_ray_slope * search.slope0):
-                # Linear up to the ray's end: the maximizer lies further on.
-                longer_end = min(2.0 * t_end, reach / d_norm)
-                if not longer_end > t_end:
-                    break
-                counters.coordinator_time_s += time.perf_counter() - t0
-                longer = self._extend(d, longer_end, traces, search.t_limit, budget, counters)
-                t0 = time.perf_counter()
-                if longer is None:
-                    break
-                traces, t_end = longer, longer_end
+                traces, t_end = longer, end
                 search = model.line_search(d, traces)
             counters.breakpoints += search.breakpoints
             if s.max_trace_changes:
@@ -498,6 +484,25 @@ class ParametricCoordinator:
                 # The agents' support values decide, and the solve goes on if they do not
                 # prove infeasibility (coordinator.infeasibility.DivergenceWatch).
                 self._certify_infeasible(lam, d, counters)
+
+    def _ray_end(self, d: np.ndarray, t_end: float, reach: float,
+                 traces: dict[str, DualTrace], search: LineSearch, lazy: bool,
+                 budget: int | None) -> float | None:
+        """Where the traces of the ray go on in one more round, or ``None``: to ``t_end``
+        while the summed dual's maximizer lies beyond the lazily traced part; to twice
+        ``t_end`` (within ``reach``) when the dual is linear up to the ray's end once the
+        flat rows' damping is at its floor (``linear_ray_slope``)."""
+        s = self.settings
+        if lazy and not search.bounded and search.t_limit < t_end:
+            return t_end
+        if (s.linear_ray_slope > 0 and budget is not None and not search.bounded
+                and self._shrink >= s.max_damping_shrink and search.slope0 > 0.0
+                and search.breakpoints == 0 and search.t_limit >= t_end * (1 - 1e-12)
+                and float(self.model.slope_bound(d, traces, np.array([t_end]))[0])
+                >= s.linear_ray_slope * search.slope0):
+            longer_end = min(2.0 * t_end, reach)
+            return longer_end if longer_end > t_end else None
+        return None
 
     def _extend(self, d: np.ndarray, t_end: float, traces: dict[str, DualTrace],
                 t_limit: float, budget: int, counters: _Counters
