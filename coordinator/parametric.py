@@ -39,6 +39,12 @@ from coordinator.transport import AgentTransport
 _NEWTON_STEP_TOL = 1e-6
 # Part of a proximal step below which an agent's move counts as rounding (unbounded rays).
 _RAY_NOISE = 1e-6
+#: A step that a kink stops within this part of its ray leaves the damping's scale as it
+#: was: the point sat on the kink, whatever the damping. Divided there, the scale of a
+#: stiff instance (one Hessian entry times 1e6) fell after every such step and grew after
+#: every full one, and the two alternated for 500 rounds, 87 of 240,000 gained in each
+#: pair; kept, 60 rounds.
+_DOORSTEP = 1e-6
 
 
 @dataclass(frozen=True)
@@ -111,12 +117,12 @@ class ParametricSettings:
         The damping of the Newton system (``hessian_reg`` to ``max_hessian_reg``,
         and ``flat_damping``) is divided by a scale that grows by ``damping_shrink``
         (up to ``max_damping_shrink``) after every step whose exact line search ended
-        at the end of its ray, and shrinks by it after any other (Levenberg and
-        Marquardt's rule). Along the directions without curvature (coupled
-        variables all at bounds) the dual is linear up to their next kink, and a
-        damped step crawls there: on EPANET Net6 (24 h) three such rows kept the
-        residual at 2.4e3 for 500 full steps, each moving them by 0.07, and a
-        combination of curved rows did the same at 5e2.
+        at the end of its ray, and shrinks by it after any other that a kink did not
+        stop at its very start (Levenberg and Marquardt's rule). Along the directions
+        without curvature (coupled variables all at bounds) the dual is linear up to
+        their next kink, and a damped step crawls there: on EPANET Net6 (24 h) three
+        such rows kept the residual at 2.4e3 for 500 full steps, each moving them by
+        0.07, and a combination of curved rows did the same at 5e2.
     gap_tol : float
         Largest duality gap ``sum_j |lambda_j r_j|`` of the agents' solutions (``r``
         the coupling residual), relative to the size of the Lagrangian's terms
@@ -458,8 +464,10 @@ class ParametricCoordinator:
             t = search.t
             if s.damping_shrink > 1.0:
                 at_ray_end = t_end >= s.t_max * (1 - 1e-12) and t >= t_end * (1 - 1e-12)
-                self._shrink = min(s.max_damping_shrink, self._shrink * s.damping_shrink) \
-                    if at_ray_end else max(1.0, self._shrink / s.damping_shrink)
+                if at_ray_end:
+                    self._shrink = min(s.max_damping_shrink, self._shrink * s.damping_shrink)
+                elif t >= _DOORSTEP * t_end:
+                    self._shrink = max(1.0, self._shrink / s.damping_shrink)
             self._count_solves(model.advance(d, t, traces), counters)
             counters.useful_changes += model.useful_changes
             self._commit = t

@@ -418,6 +418,27 @@ def test_a_ray_along_which_the_dual_stays_linear_is_lengthened():
     assert result.iterations <= 150
 
 
+def _with_stiff_entry(problem, i, j):
+    """``problem`` with entry ``(j, j)`` of agent ``i``'s Hessian times 1e6 (1e6 if 0)."""
+    H = as_dense(problem.subproblems[i].H).copy()
+    H[j, j] = H[j, j] * 1e6 if H[j, j] else 1e6
+    subs = list(problem.subproblems)
+    subs[i] = dataclasses.replace(subs[i], H=H)
+    return CoupledProblem(subs, problem.n)
+
+
+def test_a_kink_at_the_start_of_a_ray_leaves_the_damping_as_it_was():
+    # Optimal multipliers at 3e5 from zeros: full steps (the damping's scale grown) and
+    # steps stopped by a kink 1e-9 into their ray (the scale shrunk again) alternated,
+    # 87 of the 240,000 to climb gained every two rounds, no optimum in 500 rounds.
+    problem = _with_stiff_entry(random_problem(3, 4, 5, seed=20489, kind="mixed"), 0, 0)
+    reference = solve_centralized(problem, "clarabel", tol=1e-10)
+    result = _solve(problem)
+    assert reference.status == "optimal" and result.status == "optimal", result.message
+    assert abs(result.objective - reference.objective) <= 1e-8 * (1 + abs(reference.objective))
+    assert result.iterations <= 150
+
+
 @pytest.mark.parametrize(("kind", "subsystems", "size", "coupling", "seed", "stiff"),
                          [("psd", 5, 3, 8, 132581, (1, 1)),
                           ("zero_hessian", 4, 18, 2, 117415, (0, 0))])
@@ -426,13 +447,8 @@ def test_one_stiff_variable_does_not_slow_every_flat_direction(kind, subsystems,
     # One Hessian entry times 1e6 in a singular agent: with the proximal weight scaled by
     # the largest diagonal entry the flat directions moved by |slope| / 1e4 a round and
     # the proximal rounds did not settle after 100 (-10.50 against -10.86 for the first).
-    problem = random_problem(subsystems, size, coupling, seed=seed, kind=kind)
-    i, j = stiff
-    H = as_dense(problem.subproblems[i].H).copy()
-    H[j, j] = H[j, j] * 1e6 if H[j, j] else 1e6
-    subs = list(problem.subproblems)
-    subs[i] = dataclasses.replace(subs[i], H=H)
-    problem = CoupledProblem(subs, problem.n)
+    problem = _with_stiff_entry(random_problem(subsystems, size, coupling, seed=seed,
+                                               kind=kind), *stiff)
     reference = solve_centralized(problem, "clarabel", tol=1e-10)
     result = _solve(problem)
     assert reference.status == "optimal" and result.status == "optimal", result.message
