@@ -493,13 +493,13 @@ class ParametricCoordinator:
                 # prove infeasibility (coordinator.infeasibility.DivergenceWatch).
                 self._certify_infeasible(lam, d, counters)
 
-    def _ray_end(self, d: np.ndarray, t_end: float, reach: float,
+    def _ray_end(self, d: np.ndarray, t_end: float, t_reach: float,
                  traces: dict[str, DualTrace], search: LineSearch, lazy: bool,
                  budget: int | None) -> float | None:
         """Where the traces of the ray go on in one more round, or ``None``: to ``t_end``
         while the summed dual's maximizer lies beyond the lazily traced part; to twice
-        ``t_end`` (within ``reach``) when the dual is linear up to the ray's end once the
-        flat rows' damping is at its floor (``linear_ray_slope``)."""
+        ``t_end`` (within the ray's reach ``t_reach``) when the dual is linear up to the
+        ray's end once the flat rows' damping is at its floor (``linear_ray_slope``)."""
         s = self.settings
         if lazy and not search.bounded and search.t_limit < t_end:
             return t_end
@@ -508,7 +508,7 @@ class ParametricCoordinator:
                 and search.breakpoints == 0 and search.t_limit >= t_end * (1 - 1e-12)
                 and float(self.model.slope_bound(d, traces, np.array([t_end]))[0])
                 >= s.linear_ray_slope * search.slope0):
-            longer_end = min(2.0 * t_end, reach)
+            longer_end = min(2.0 * t_end, t_reach)
             return longer_end if longer_end > t_end else None
         return None
 
