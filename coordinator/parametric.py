@@ -146,7 +146,11 @@ class ParametricSettings:
         every family took 1,881 rounds either way, the Barcelona-size 24 h loop the
         same rounds.
         Lengthened before the damping's floor, an instance of Hessians times 1e-6
-        took more than 500 rounds instead of 38.
+        took more than 500 rounds instead of 38. The factor a lengthened ray reached
+        divides the flat rows' damping of the next directions (until a step ends short
+        of its ray): without it every step doubled its way out again from ``t = 1``,
+        four rounds a step, and a row-scaled zero-Hessian instance took 450 rounds
+        instead of 157.
     undamped_after_kinks : int
         After a full Newton step (``t = 1``) that crossed at most this many kinks,
         the next direction's curved rows get only ``hessian_reg``, not the damping
@@ -300,6 +304,7 @@ class ParametricCoordinator:
         self._radius: float | None = None
         self._last_step = 0.0
         self._shrink = 1.0
+        self._flat_reach = 1.0
         self._last_kinks: int | None = None
         self._farkas_direction: np.ndarray | None = None
         self._certified_size: float | None = None
@@ -405,7 +410,7 @@ class ParametricCoordinator:
             # follows the residual, would only cost a last polishing step.
             undamped = self._last_kinks is not None \
                 and self._last_kinks <= s.undamped_after_kinks
-            flat = (s.flat_damping or reg) / self._shrink
+            flat = (s.flat_damping or reg) / (self._shrink * self._flat_reach)
             d = newton_direction(neg_hess, grad,
                                  s.hessian_reg if undamped else max(s.hessian_reg,
                                                                     reg / self._shrink),
@@ -466,8 +471,12 @@ class ParametricCoordinator:
                 at_ray_end = t_end >= s.t_max * (1 - 1e-12) and t >= t_end * (1 - 1e-12)
                 if at_ray_end:
                     self._shrink = min(s.max_damping_shrink, self._shrink * s.damping_shrink)
+                    if t > s.t_max:
+                        # A ray lengthened to t: the flat rows' steps were t times short.
+                        self._flat_reach *= t / s.t_max
                 elif t >= _DOORSTEP * t_end:
                     self._shrink = max(1.0, self._shrink / s.damping_shrink)
+                    self._flat_reach = 1.0
             self._count_solves(model.advance(d, t, traces), counters)
             counters.useful_changes += model.useful_changes
             self._commit = t

@@ -418,6 +418,18 @@ def test_a_ray_along_which_the_dual_stays_linear_is_lengthened():
     assert result.iterations <= 150
 
 
+def test_the_reach_of_a_lengthened_ray_carries_into_the_next_directions():
+    # Rows in units 1e-3 to 1e3 apart, one of them curved below the flat threshold: each
+    # step's ray was lengthened from t = 1 to 8 or 16 again (four rounds a step, 0.012 of
+    # the dual gained each), 450 rounds in all.
+    problem = _rows_in_units(random_problem(5, 6, 5, seed=455, kind="zero_hessian"), 455)
+    reference = solve_centralized(problem, "clarabel", tol=1e-10)
+    result = _solve(problem)
+    assert reference.status == "optimal" and result.status == "optimal", result.message
+    assert abs(result.objective - reference.objective) <= 1e-8 * (1 + abs(reference.objective))
+    assert result.iterations <= 250
+
+
 def _with_stiff_entry(problem, i, j):
     """``problem`` with entry ``(j, j)`` of agent ``i``'s Hessian times 1e6 (1e6 if 0)."""
     H = as_dense(problem.subproblems[i].H).copy()
