@@ -26,6 +26,16 @@ def _solve(problem):
         return solve_parametric(transport, problem.n)
 
 
+def _optimal_as_clarabel(problem, rel_tol):
+    """The engine's result on ``problem``, checked optimal with the objective of Clarabel
+    at 1e-10 within ``rel_tol`` (relative)."""
+    reference = solve_centralized(problem, "clarabel", tol=1e-10)
+    result = _solve(problem)
+    assert reference.status == "optimal" and result.status == "optimal", result.message
+    assert abs(result.objective - reference.objective) <= rel_tol * (1 + abs(reference.objective))
+    return result
+
+
 @given(
     subsystems=st.integers(2, 8),
     size=st.integers(5, 30),
@@ -291,10 +301,7 @@ def test_hessians_far_below_the_rows_are_no_infeasibility(kind, subsystems, size
     # unbounded, and the agent reported its constraints infeasible.
     problem = _hessians_scaled(random_problem(subsystems, size, coupling, seed=seed, kind=kind),
                                1e-6)
-    reference = solve_centralized(problem, "clarabel", tol=1e-10)
-    result = _solve(problem)
-    assert reference.status == "optimal" and result.status == "optimal", result.message
-    assert abs(result.objective - reference.objective) <= 1e-8 * (1 + abs(reference.objective))
+    _optimal_as_clarabel(problem, 1e-8)
 
 
 @pytest.mark.parametrize(("kind", "subsystems", "size", "coupling", "seed"),
@@ -308,10 +315,7 @@ def test_hessians_far_above_the_rows_are_no_dependent_active_set(kind, subsystem
     # agents' refactorizations failed (156 of 300 such instances ended in an internal error).
     problem = _hessians_scaled(random_problem(subsystems, size, coupling, seed=seed, kind=kind),
                                1e6)
-    reference = solve_centralized(problem, "clarabel", tol=1e-10)
-    result = _solve(problem)
-    assert reference.status == "optimal" and result.status == "optimal", result.message
-    assert abs(result.objective - reference.objective) <= 1e-8 * (1 + abs(reference.objective))
+    _optimal_as_clarabel(problem, 1e-8)
 
 
 def test_an_exception_inside_an_agent_is_an_error_status_not_a_traceback(monkeypatch):
@@ -346,10 +350,7 @@ def test_duplicate_rows_large_beside_the_hessian_do_not_cycle(build):
     # as a rate: the twins traded places at the same t until "no progress after 37
     # degenerate steps" ended the solve with an error.
     problem = build()
-    reference = solve_centralized(problem, "clarabel", tol=1e-10)
-    result = _solve(problem)
-    assert reference.status == "optimal" and result.status == "optimal", result.message
-    assert abs(result.objective - reference.objective) <= 1e-8 * (1 + abs(reference.objective))
+    _optimal_as_clarabel(problem, 1e-8)
 
 
 def _units_changed(problem, c):
@@ -400,10 +401,7 @@ def test_rows_in_units_far_apart_end_at_the_optimum(kind, subsystems, size, coup
     # the optimum (the duality gap of its solutions says so, whatever the units).
     problem = _rows_in_units(random_problem(subsystems, size, coupling, seed=seed, kind=kind),
                              seed)
-    reference = solve_centralized(problem, "clarabel", tol=1e-10)
-    result = _solve(problem)
-    assert reference.status == "optimal" and result.status == "optimal", result.message
-    assert abs(result.objective - reference.objective) <= 1e-8 * (1 + abs(reference.objective))
+    _optimal_as_clarabel(problem, 1e-8)
 
 
 def test_a_ray_along_which_the_dual_stays_linear_is_lengthened():
@@ -411,10 +409,7 @@ def test_a_ray_along_which_the_dual_stays_linear_is_lengthened():
     # the full Newton steps gained their initial slope (the dual linear to the ray's end)
     # for 300 rounds, far short of the optimum.
     problem = _rows_in_units(random_problem(6, 5, 8, seed=191, kind="psd"), 191)
-    reference = solve_centralized(problem, "clarabel", tol=1e-10)
-    result = _solve(problem)
-    assert reference.status == "optimal" and result.status == "optimal", result.message
-    assert abs(result.objective - reference.objective) <= 1e-7 * (1 + abs(reference.objective))
+    result = _optimal_as_clarabel(problem, 1e-7)
     assert result.iterations <= 150
 
 
@@ -423,10 +418,7 @@ def test_the_reach_of_a_lengthened_ray_carries_into_the_next_directions():
     # step's ray was lengthened from t = 1 to 8 or 16 again (four rounds a step, 0.012 of
     # the dual gained each), 450 rounds in all.
     problem = _rows_in_units(random_problem(5, 6, 5, seed=455, kind="zero_hessian"), 455)
-    reference = solve_centralized(problem, "clarabel", tol=1e-10)
-    result = _solve(problem)
-    assert reference.status == "optimal" and result.status == "optimal", result.message
-    assert abs(result.objective - reference.objective) <= 1e-8 * (1 + abs(reference.objective))
+    result = _optimal_as_clarabel(problem, 1e-8)
     assert result.iterations <= 250
 
 
@@ -444,10 +436,7 @@ def test_a_kink_at_the_start_of_a_ray_leaves_the_damping_as_it_was():
     # steps stopped by a kink 1e-9 into their ray (the scale shrunk again) alternated,
     # 87 of the 240,000 to climb gained every two rounds, no optimum in 500 rounds.
     problem = _with_stiff_entry(random_problem(3, 4, 5, seed=20489, kind="mixed"), 0, 0)
-    reference = solve_centralized(problem, "clarabel", tol=1e-10)
-    result = _solve(problem)
-    assert reference.status == "optimal" and result.status == "optimal", result.message
-    assert abs(result.objective - reference.objective) <= 1e-8 * (1 + abs(reference.objective))
+    result = _optimal_as_clarabel(problem, 1e-8)
     assert result.iterations <= 150
 
 
@@ -461,8 +450,5 @@ def test_one_stiff_variable_does_not_slow_every_flat_direction(kind, subsystems,
     # the proximal rounds did not settle after 100 (-10.50 against -10.86 for the first).
     problem = _with_stiff_entry(random_problem(subsystems, size, coupling, seed=seed,
                                                kind=kind), *stiff)
-    reference = solve_centralized(problem, "clarabel", tol=1e-10)
-    result = _solve(problem)
-    assert reference.status == "optimal" and result.status == "optimal", result.message
-    assert abs(result.objective - reference.objective) <= 1e-7 * (1 + abs(reference.objective))
+    result = _optimal_as_clarabel(problem, 1e-7)
     assert result.info["proximal_rounds"] <= 30
