@@ -173,6 +173,17 @@ class ParametricSettings:
         Its relative tolerance (coupling and local residuals, complementarity gap).
     interior_centring : float
         Its centring parameter (each step aims at this times the mean complementarity).
+    stall_restart : int
+        After this many Newton steps without the coupling residual falling below 0.99
+        of its best, restart once from the multipliers the interior-point method
+        reaches from the current ones (0: never). Path following crosses no kinks:
+        from zeros two hunt instances with one Hessian entry times 1e6 (optimal
+        multipliers 1e4 to 1e5) crawled for 500 rounds and are optimal in 112 and 210
+        with it; of 600 such instances one more is optimal (190 rounds, where the
+        resyncs had failed after 269) and one takes 85 rounds instead of 177. After 20
+        steps instead, that resync failure stays. No other solve measured changed: 150
+        random instances of every family, 4,800 scaled hunt solves, 600 infeasible
+        ones, the Barcelona-size closed loops.
     """
 
     max_iterations: int = 500
@@ -202,6 +213,7 @@ class ParametricSettings:
     interior_max_rounds: int = 60
     interior_tol: float = 1e-7
     interior_centring: float = 0.1
+    stall_restart: int = 50
 
     def __post_init__(self) -> None:
         if self.max_trace_changes < 0 or self.max_trace_growth < 1:
@@ -213,6 +225,8 @@ class ParametricSettings:
         if self.first_trace_changes < 1:
             raise ValueError(f"first_trace_changes must be >= 1 (a chunk of no kinks traces "
                              f"nothing), got {self.first_trace_changes}")
+        if self.stall_restart < 0:
+            raise ValueError(f"stall_restart must be >= 0 (0: never), got {self.stall_restart}")
 
 
 @dataclass
@@ -312,6 +326,7 @@ class ParametricCoordinator:
         # The multipliers of the last Newton step: what a solve cut short has reached.
         self._reached: np.ndarray | None = None
         self._interior: InteriorStart | None = None
+        self._restarted = False
 
     # -- rounds ------------------------------------------------------------------------------
 
@@ -367,6 +382,21 @@ class ParametricCoordinator:
         counters.coordinator_time_s += start.coordinator_time_s
         return start
 
+    def _from_interior_point(self, lam: np.ndarray, counters: _Counters) -> np.ndarray:
+        """Run the interior-point method from ``lam`` and return the multipliers it reached
+        (``lam`` when it did not converge); the Newton steps' state starts afresh there."""
+        self._interior = self._interior_start(lam, counters)
+        if self._interior.converged:
+            # Its multipliers are optimal to its tolerance: the first Newton direction is
+            # undamped on the curved rows, as after a full step across no kink (damped, it
+            # stopped at 3e-11 of the coupling terms on the Barcelona-size 10 h QP instead
+            # of at rounding level).
+            self._last_kinks = 0
+            self._last_step = float(np.max(np.abs(self._interior.lam - lam), initial=0.0))
+            self._shrink = self._flat_reach = 1.0
+            self._radius = None
+        return self._interior.lam
+
     # -- Newton loop -------------------------------------------------------------------------
 
     def _newton(self, lam: np.ndarray, counters: _Counters) -> np.ndarray:
@@ -400,6 +430,16 @@ class ParametricCoordinator:
                 counters.coordinator_time_s += time.perf_counter() - t0
                 self._certify_infeasible(lam, grad, counters)
                 t0 = time.perf_counter()
+            if s.stall_restart and stalled >= s.stall_restart and not self._restarted:
+                # A crawl: the exact steps have stopped gaining, path following crosses
+                # no kinks (see ``ParametricSettings.stall_restart``).
+                self._restarted = True
+                counters.coordinator_time_s += time.perf_counter() - t0
+                lam = self._from_interior_point(lam, counters)
+                self._pieces(lam, counters)
+                best, stalled = np.inf, 0
+                last_full_newton = False
+                continue
             neg_hess = model.negative_hessian()
             # The damping keeps the floor of 1 that the stopping test dropped: without it
             # the Barcelona-size 24 h loop took 5.40 effective iterations per warm step
@@ -644,18 +684,10 @@ class ParametricCoordinator:
         self._tol_factor = 1.0
         ray: list[dict[str, PrimalReport]] = []
         self._interior = None
+        self._restarted = False
         try:
             if lam0 is None and self.settings.cold_start == "interior_point":
-                self._interior = self._interior_start(lam, counters)
-                if self._interior.converged:
-                    # Its multipliers are optimal to its tolerance: the first Newton
-                    # direction is undamped on the curved rows, as after a full step
-                    # across no kink (damped, it stopped at 3e-11 of the coupling terms
-                    # on the Barcelona-size 10 h QP instead of at rounding level).
-                    self._last_kinks = 0
-                    self._last_step = float(np.max(np.abs(self._interior.lam - lam),
-                                                   initial=0.0))
-                lam = self._interior.lam
+                lam = self._from_interior_point(lam, counters)
             self._pieces(lam, counters)
             while True:
                 lam = self._newton(lam, counters)
@@ -784,6 +816,7 @@ class ParametricCoordinator:
             "interior_rounds": self._interior.rounds if self._interior else 0,
             "interior_converged": bool(self._interior and self._interior.converged),
             "interior_message": self._interior.message if self._interior else "",
+            "stall_restart": self._restarted,
         }
         result = SolveResult(method="parametric", status=status, lam=lam,
                              iterations=counters.rounds,

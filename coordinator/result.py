@@ -76,7 +76,8 @@ class SolveResult:
         if self.info.get("interior_rounds"):
             out["interior_start"] = {"rounds": int(self.info["interior_rounds"]),
                                      "converged": bool(self.info["interior_converged"]),
-                                     "message": str(self.info["interior_message"])}
+                                     "message": str(self.info["interior_message"]),
+                                     "after_stall": bool(self.info.get("stall_restart"))}
         cert = self.info.get("certificate")
         if cert is not None:
             out["certificate"] = {k: _finite_or_none(v) for k, v in cert.items()}

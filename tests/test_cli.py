@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -10,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from plants.random_qp import random_problem
+from protocol.problem import CoupledProblem, as_dense
 from protocol.qpformat import save_problem
 
 pytestmark = pytest.mark.timeout(300)
@@ -59,6 +61,22 @@ def test_the_interior_point_start_is_a_flag_of_solve(tmp_path):
     assert "interior start:" in text.stdout and "converged" in text.stdout
     bad = _run("solve", str(path), "--cold-start", "barrier")
     assert bad.returncode == 2 and "invalid choice" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_solve_says_when_the_exact_steps_stalled_into_the_interior_point_method(tmp_path):
+    # One Hessian entry times 1e6: the exact steps from zeros crawl (tests of the engine).
+    problem = random_problem(2, 4, 9, seed=79008, kind="psd")
+    H = as_dense(problem.subproblems[0].H).copy()
+    H[0, 0] = H[0, 0] * 1e6 if H[0, 0] else 1e6
+    subs = [dataclasses.replace(problem.subproblems[0], H=H), *problem.subproblems[1:]]
+    path = tmp_path / "p.json"
+    save_problem(CoupledProblem(subs, problem.n), path)
+    par = json.loads(_run("solve", str(path), "--json").stdout)
+    cen = json.loads(_run("solve", str(path), "--method", "centralized", "--json").stdout)
+    assert par["status"] == "optimal"
+    assert par["interior_start"]["after_stall"] and par["interior_start"]["converged"]
+    assert abs(par["objective"] - cen["objective"]) <= 1e-8 * (1 + abs(cen["objective"]))
+    assert "after the exact steps stalled" in _run("solve", str(path)).stdout
 
 
 def test_infeasible_problem_reports_status_and_message(tmp_path):

@@ -278,6 +278,8 @@ def test_result_and_settings_round_trip():
     # A lazy ray whose chunks trace no kink would never move: refused in one line.
     with pytest.raises(ProtocolError, match="first_trace_changes must be >= 1"):
         settings_from_dict(ParametricSettings, {"first_trace_changes": 0})
+    with pytest.raises(ProtocolError, match="stall_restart must be >= 0"):
+        settings_from_dict(ParametricSettings, {"stall_restart": -1})
 
 
 def test_key_layout():

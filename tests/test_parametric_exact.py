@@ -440,6 +440,19 @@ def test_a_kink_at_the_start_of_a_ray_leaves_the_damping_as_it_was():
     assert result.iterations <= 150
 
 
+@pytest.mark.parametrize(("kind", "subsystems", "size", "coupling", "seed"),
+                         [("mixed", 2, 6, 8, 65358), ("psd", 2, 4, 9, 79008)])
+def test_a_crawl_of_the_exact_steps_restarts_from_the_interior_point_method(
+        kind, subsystems, size, coupling, seed):
+    # Optimal multipliers at 1e4 to 1e5 from zeros: the steps crawled for 500 rounds
+    # (the first reached a dual of 2.2e4 of 5.7e4, the second 1,077 of 12,885).
+    problem = _with_stiff_entry(random_problem(subsystems, size, coupling, seed=seed,
+                                               kind=kind), 0, 0)
+    result = _optimal_as_clarabel(problem, 1e-8)
+    assert result.info["stall_restart"]
+    assert result.iterations <= 250
+
+
 @pytest.mark.parametrize(("kind", "subsystems", "size", "coupling", "seed", "stiff"),
                          [("psd", 5, 3, 8, 132581, (1, 1)),
                           ("zero_hessian", 4, 18, 2, 117415, (0, 0))])

@@ -45,8 +45,9 @@ def _cmd_solve(args: argparse.Namespace) -> int:
         effective = result.effective_iterations
         print(f"iterations:        {result.iterations} ({effective:.2f} effective)")
         if result.info.get("interior_rounds"):
+            when = ", after the exact steps stalled" if result.info.get("stall_restart") else ""
             print(f"interior start:    {result.info['interior_rounds']} of those rounds "
-                  f"({result.info['interior_message']})")
+                  f"({result.info['interior_message']}{when})")
         print(f"solve time:        {result.solve_time_s:.4f} s")
         print(f"coupling residual: {result.coupling_residual:.3e}")
         if result.message:
