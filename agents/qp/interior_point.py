@@ -11,7 +11,9 @@ multiplier; the coordinator sums them, solves for the direction of the multiplie
 sends each agent its part. Every agent then steps with its own step lengths (the
 fraction to the boundary of its own slacks and multipliers), so one iteration costs one
 round; the coordinator keeps the views consistent (:class:`SchurBlock` carries the
-multipliers each block was formed at). The exact engine starts from the multipliers
+multipliers each block was formed at). A step cut short by the boundary takes a local
+second-order correction (Mehrotra's, at fixed coupling multipliers) when it lengthens
+the step. The exact engine starts from the multipliers
 this reaches and certifies the answer: this method only shortens the way there.
 
 Local problem in the stacked form of :class:`agents.qp.local_qp.LocalQP`,
@@ -44,6 +46,12 @@ CENTRE_ITERATIONS = 20
 #: ``H`` (at least 1): the equality block gets ``-delta``, so dependent equality rows
 #: leave it nonsingular.
 _STATIC_REG = 1e-11
+#: Weight of the second-order term ``ds dz`` in the corrector of a coupled step (see
+#: :meth:`InteriorPointIterate.step`). On six cold water-network QPs the start took
+#: 24, 18, 14, 17, 14 and 18 rounds without a corrector, 19, 20, 12, 15, 14 and 16
+#: with the whole term, and 19, 15, 13, 13, 14 and 16 with half of it (0.4 and 0.6
+#: within a round of that).
+CORRECTOR_WEIGHT = 0.5
 
 
 @dataclass(frozen=True)
@@ -214,7 +222,7 @@ class InteriorPointIterate:
             rhs = np.column_stack([rhs, coupling_columns])
         # Without the coupling columns (local centring) the multipliers cannot move.
         sol = lu.solve(rhs)
-        self._cache = (sol, rp, D)
+        self._cache = (sol, rp, D, lu)
         return sol, residual
 
     def _factor(self, D: np.ndarray) -> spla.SuperLU:
@@ -248,6 +256,10 @@ class InteriorPointIterate:
     def step(self, dlam: np.ndarray, mu: float) -> tuple[float, float]:
         """Step along the direction for multiplier change ``dlam`` and target ``mu``.
 
+        A coupled step (after :meth:`block`) that the boundary cuts short takes the
+        correction of ``CORRECTOR_WEIGHT`` times its products ``ds dz``
+        (:meth:`correction`) when that lengthens the shorter of its two step lengths.
+
         Parameters
         ----------
         dlam : (t,) ndarray
@@ -262,10 +274,11 @@ class InteriorPointIterate:
         """
         if self._cache is None:
             raise RuntimeError("step before block")
-        sol, rp, D = self._cache
+        sol, rp, D, lu = self._cache
         self._cache = None
         full = sol[:, 0] + mu * sol[:, 1]
-        if sol.shape[1] > 2:
+        coupled = sol.shape[1] > 2
+        if coupled:
             full -= sol[:, 2:] @ dlam
         dx, dy = full[: self.n], full[self.n :]
         s, z = self.s, self.z
@@ -273,11 +286,50 @@ class InteriorPointIterate:
         ds = -rp - Adx
         dz = (mu - s * z + z * rp) / s + D * Adx
         primal, dual = _fraction_to_boundary(s, ds), _fraction_to_boundary(z, dz)
+        if coupled and min(primal, dual) < 1.0 and CORRECTOR_WEIGHT > 0.0:
+            cx, cy, cs, cz = self.correction(lu, D, CORRECTOR_WEIGHT * ds * dz)
+            longer = (_fraction_to_boundary(s, ds + cs), _fraction_to_boundary(z, dz + cz))
+            if min(longer) > min(primal, dual):
+                dx, dy, ds, dz = dx + cx, dy + cy, ds + cs, dz + cz
+                primal, dual = longer
         self.x = self.x + primal * dx
         self.s = s + primal * ds
         self.y = self.y + dual * dy
         self.z = z + dual * dz
         return primal, dual
+
+    def correction(self, lu: spla.SuperLU, D: np.ndarray, term: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The change of a step that moves ``term`` to the right of its complementarity
+        equations (Mehrotra's second-order correction, at fixed coupling multipliers).
+
+        The step solves ``z ds + s dz = mu - s z`` linearized; with ``ds dz`` its products
+        would be exact. The correction ``(cx, cy, cs, cz)`` solves the same KKT system
+        with every residual zero but ``z cs + s cz = -term``: the local rows stay as the
+        step leaves them, and the change of the coupling image ``M cx`` goes into the
+        coupling residual of the next block, which the coordinator's next direction
+        removes (kept out with a change of the agent's multipliers, the start took 44
+        rounds instead of 24 on the cold Barcelona-size 24 h QP; left in, 19).
+
+        Parameters
+        ----------
+        lu : SuperLU
+            The barrier KKT system factorized at this iterate.
+        D : (m,) ndarray
+            ``z / s`` at this iterate.
+        term : (m,) ndarray
+            The products moved to the right-hand side (the step's ``ds dz``, weighted).
+
+        Returns
+        -------
+        cx, cy, cs, cz : ndarray
+            The correction of ``x``, of the equality multipliers, of ``s`` and of ``z``.
+        """
+        w = term / self.s
+        sol = lu.solve(np.concatenate([self.AT @ w, np.zeros(self._p)]))
+        cx, cy = sol[: self.n], sol[self.n :]
+        Acx = self.A @ cx
+        return cx, cy, -Acx, -w + D * Acx
 
     @property
     def pairs(self) -> int:
