@@ -51,18 +51,20 @@ def test_the_correction_moves_only_the_complementarity_products(seed, n):
     assert np.max(np.abs(z * cs + s * cz + term)) <= 1e-9 * scale
 
 
-def test_the_corrector_saves_rounds_of_the_interior_point_start(monkeypatch):
+def test_each_corrector_saves_rounds_of_the_interior_point_start(monkeypatch):
     # The cold Barcelona-size 6 h MPC QP in 4 groups: 18 rounds of the start without the
-    # corrector, 16 with it.
+    # correctors, 16 with the second-order one, 15 with the centrality one after it.
     net = barcelona_network(0)
     problem, _layout = build_mpc_problem(net, auto_partition(net, 4), None, None, None,
                                          horizon=6)
-    rounds = {}
-    for weight in (0.0, interior_point.CORRECTOR_WEIGHT):
+    settings = ParametricSettings(cold_start="interior_point")
+    rounds = []
+    for weight, centrality in ((0.0, 0), (interior_point.CORRECTOR_WEIGHT, 0),
+                               (interior_point.CORRECTOR_WEIGHT, 1)):
         monkeypatch.setattr(interior_point, "CORRECTOR_WEIGHT", weight)
+        monkeypatch.setattr(interior_point, "CENTRALITY_CORRECTORS", centrality)
         with InProcessTransport(problem) as transport:
-            result = solve_parametric(transport, problem.n,
-                                      ParametricSettings(cold_start="interior_point"))
+            result = solve_parametric(transport, problem.n, settings)
         assert result.status == "optimal" and result.info["interior_converged"]
-        rounds[weight] = result.info["interior_rounds"]
-    assert rounds[interior_point.CORRECTOR_WEIGHT] < rounds[0.0]
+        rounds.append(result.info["interior_rounds"])
+    assert rounds[0] > rounds[1] > rounds[2], rounds

@@ -11,9 +11,9 @@ multiplier; the coordinator sums them, solves for the direction of the multiplie
 sends each agent its part. Every agent then steps with its own step lengths (the
 fraction to the boundary of its own slacks and multipliers), so one iteration costs one
 round; the coordinator keeps the views consistent (:class:`SchurBlock` carries the
-multipliers each block was formed at). A step cut short by the boundary takes a local
-second-order correction (Mehrotra's, at fixed coupling multipliers) when it lengthens
-the step. The exact engine starts from the multipliers
+multipliers each block was formed at). A step cut short by the boundary takes local
+correctors (Mehrotra's second-order one and Gondzio's centrality one, at fixed
+coupling multipliers: no round) where they lengthen it. The exact engine starts from the multipliers
 this reaches and certifies the answer: this method only shortens the way there.
 
 Local problem in the stacked form of :class:`agents.qp.local_qp.LocalQP`,
@@ -50,8 +50,15 @@ _STATIC_REG = 1e-11
 #: :meth:`InteriorPointIterate.step`). On six cold water-network QPs the start took
 #: 24, 18, 14, 17, 14 and 18 rounds without a corrector, 19, 20, 12, 15, 14 and 16
 #: with the whole term, and 19, 15, 13, 13, 14 and 16 with half of it (0.4 and 0.6
-#: within a round of that).
+#: within a round of that). 0 turns both correctors off.
 CORRECTOR_WEIGHT = 0.5
+#: Gondzio's centrality correctors after it, each while the last one lengthened the
+#: step: the products at the step lengthened by CENTRALITY_REACH are pulled into
+#: ``[CENTRALITY_BOX mu, mu / CENTRALITY_BOX]``. On the same QPs one gave 16, 15, 12, 12,
+#: 13 and 15 rounds, two 16, 14, 12, 13, 15 and 14, three 17, 15, 12, 15, 16 and 15.
+CENTRALITY_CORRECTORS = 1
+CENTRALITY_REACH = 0.2
+CENTRALITY_BOX = 0.1
 
 
 @dataclass(frozen=True)
@@ -258,7 +265,8 @@ class InteriorPointIterate:
 
         A coupled step (after :meth:`block`) that the boundary cuts short takes the
         correction of ``CORRECTOR_WEIGHT`` times its products ``ds dz``
-        (:meth:`correction`) when that lengthens the shorter of its two step lengths.
+        (:meth:`correction`) when that lengthens the shorter of its two step lengths,
+        then Gondzio's centrality correction (``CENTRALITY_REACH``) on the same terms.
 
         Parameters
         ----------
@@ -286,17 +294,43 @@ class InteriorPointIterate:
         ds = -rp - Adx
         dz = (mu - s * z + z * rp) / s + D * Adx
         primal, dual = _fraction_to_boundary(s, ds), _fraction_to_boundary(z, dz)
-        if coupled and min(primal, dual) < 1.0 and CORRECTOR_WEIGHT > 0.0:
-            cx, cy, cs, cz = self.correction(lu, D, CORRECTOR_WEIGHT * ds * dz)
-            longer = (_fraction_to_boundary(s, ds + cs), _fraction_to_boundary(z, dz + cz))
-            if min(longer) > min(primal, dual):
-                dx, dy, ds, dz = dx + cx, dy + cy, ds + cs, dz + cz
-                primal, dual = longer
+        if coupled and CORRECTOR_WEIGHT > 0.0:
+            (dx, dy, ds, dz), (primal, dual) = self._corrected(
+                lu, D, mu, (dx, dy, ds, dz), (primal, dual))
         self.x = self.x + primal * dx
         self.s = s + primal * ds
         self.y = self.y + dual * dy
         self.z = z + dual * dz
         return primal, dual
+
+    def _corrected(self, lu: spla.SuperLU, D: np.ndarray, mu: float,
+                   direction: tuple[np.ndarray, ...], steps: tuple[float, float]
+                   ) -> tuple[tuple[np.ndarray, ...], tuple[float, float]]:
+        """The direction ``(dx, dy, ds, dz)`` and its step lengths after the second-order
+        and the centrality correctors, each kept only where it lengthens the shorter step
+        (a centrality corrector by more than 1 %)."""
+        s, z = self.s, self.z
+        for k in range(1 + CENTRALITY_CORRECTORS):
+            shorter = min(steps)
+            if shorter >= 1.0:
+                break
+            ds, dz = direction[2], direction[3]
+            if k == 0:
+                term, gain = CORRECTOR_WEIGHT * ds * dz, 1.0
+            else:
+                trial = min(1.0, shorter + CENTRALITY_REACH)
+                products = (s + trial * ds) * (z + trial * dz)
+                term = products - np.clip(products, CENTRALITY_BOX * mu, mu / CENTRALITY_BOX)
+                gain = 1.01
+            change = self.correction(lu, D, term)
+            candidate = tuple(d + c for d, c in zip(direction, change, strict=True))
+            longer = (_fraction_to_boundary(s, candidate[2]),
+                      _fraction_to_boundary(z, candidate[3]))
+            if min(longer) > gain * shorter:
+                direction, steps = candidate, longer
+            elif k > 0:
+                break
+        return direction, steps
 
     def correction(self, lu: spla.SuperLU, D: np.ndarray, term: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
