@@ -406,10 +406,11 @@ class BusTransport(AgentTransport):
             (lam,) = args
             fields["lam"] = np.asarray(lam, dtype=float)
         elif method == "interior":
-            lam, direction, mu = args
+            lam, direction, mu, piece_at = (*args, None)[:4]
             fields["lam"] = np.asarray(lam, dtype=float)
             fields["direction"] = None if direction is None else np.asarray(direction, dtype=float)
             fields["mu"] = float(mu)
+            fields["piece_at"] = None if piece_at is None else np.asarray(piece_at, dtype=float)
         elif method == "augmented":
             target, rho = args
             fields["target"] = np.asarray(target, dtype=float)

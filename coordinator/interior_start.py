@@ -24,6 +24,7 @@ import scipy.sparse.linalg as spla
 
 from agents.qp.errors import AgentError
 from agents.qp.interior_point import SchurBlock
+from agents.qp.piece import DualPiece
 from coordinator.dual_model import hessian_pattern
 
 __all__ = ["InteriorStart", "centring_target", "interior_point_start", "reduced_direction"]
@@ -39,6 +40,19 @@ DUAL_REG = 1e-8
 #: Rounds without the local residuals halving after which a start whose coupling residual
 #: and gap meet the tolerance counts as converged.
 STALL_ROUNDS = 5
+#: The agents' local residuals at the hand-over may be this many times the tolerance:
+#: the start hands over multipliers, and the iterates whose residuals these are are
+#: dropped. On the cold Barcelona-size 24 h QP the coupling and the gap met 1e-5 a
+#: round before the slowest agent's residual (1.4e-4): 15 rounds in all with 100 (or
+#: none), 16 with 1 or 10; five other water QPs and 120 random ones the same with each.
+LOCAL_RESIDUAL_FACTOR = 100.0
+#: With the gap of a round's blocks within this many times the tolerance, the
+#: next round also asks each agent for its exact piece at the multipliers of the full
+#: step: if those blocks end the start, the exact engine needs no piece round of its own.
+#: On six cold water QPs (31 agents) 35 pieces were asked for and every start saved its
+#: round; with the largest of the three measures within 10 tolerances instead, the
+#: coupling residual, which a full step removes at once, kept three of them from it.
+PIECES_AHEAD = 10.0
 
 
 @dataclass
@@ -59,6 +73,9 @@ class InteriorStart:
         Time of the coordinator's numerics.
     agent_wall_s : float
         Wall time of the rounds.
+    pieces : dict of str to DualPiece, optional
+        Every agent's exact piece at ``lam``, answered with the last blocks (the engine's
+        first piece round, ahead); ``None`` when the last round did not ask for them.
     """
 
     lam: np.ndarray
@@ -67,6 +84,7 @@ class InteriorStart:
     message: str
     coordinator_time_s: float = 0.0
     agent_wall_s: float = 0.0
+    pieces: dict[str, DualPiece] | None = None
 
 
 def centring_target(blocks: Mapping[str, SchurBlock], centring: float, tol: float) -> float:
@@ -163,8 +181,9 @@ def interior_point_start(
     Parameters
     ----------
     call : callable
-        ``call("interior", args)`` sends one round (per agent ``(lam, direction, mu)``)
-        and returns the blocks; it counts the round.
+        ``call("interior", args)`` sends one round (per agent ``(lam, direction, mu)``,
+        with ``piece_at`` appended when the round asks for pieces ahead) and returns the
+        blocks; it counts the round.
     rows : mapping of str to int ndarray
         Every agent's coupling rows.
     n : (k,) ndarray
@@ -174,8 +193,9 @@ def interior_point_start(
     max_rounds : int
         Rounds at most.
     tol : float
-        Relative tolerance of the coupling residual, of the agents' residuals and of
-        the total complementarity gap (relative to the total cost).
+        Relative tolerance of the coupling residual and of the total complementarity gap
+        (relative to the total cost); the agents' residuals may be
+        ``LOCAL_RESIDUAL_FACTOR`` times as large.
     centring : float
         Each step aims at this times the mean complementarity product.
     divergence_bound : float
@@ -190,6 +210,8 @@ def interior_point_start(
     residuals: list[float] = []
     coordinator_s = wall_s = 0.0
     rounds = 0
+    # The multipliers of the full step whose pieces the last round asked for.
+    target: np.ndarray | None = None
 
     def give_up(message: str) -> InteriorStart:
         return InteriorStart(np.asarray(lam0, dtype=float).copy(), False, rounds, message,
@@ -221,11 +243,15 @@ def interior_point_start(
             residuals.append(residual)
             stalled = (len(residuals) > STALL_ROUNDS
                        and residual > 0.5 * residuals[-1 - STALL_ROUNDS])
-            if residual <= tol or stalled:
+            if residual <= LOCAL_RESIDUAL_FACTOR * tol or stalled:
                 coordinator_s += time.perf_counter() - t1
-                message = "converged" if residual <= tol else \
+                message = "converged" if residual <= LOCAL_RESIDUAL_FACTOR * tol else \
                     f"converged (local residuals stalled at {residual:.1e})"
-                return InteriorStart(lam, True, rounds, message, coordinator_s, wall_s)
+                pieces = None
+                if target is not None and all(b.piece is not None for b in blocks.values()):
+                    lam, pieces = target, {name: b.piece for name, b in blocks.items()}
+                return InteriorStart(lam, True, rounds, message, coordinator_s, wall_s,
+                                     pieces)
         else:
             residuals.clear()
         if rounds >= max_rounds:
@@ -237,5 +263,6 @@ def interior_point_start(
         if not (np.all(np.isfinite(d))
                 and float(np.max(np.abs(lam + d), initial=0.0)) <= divergence_bound):
             return give_up("the multipliers diverge")
+        target = lam + d if gap <= PIECES_AHEAD * tol else None
         args = {name: (lam[r], lam[r] + d[r] - blocks[name].lam, mu)
-                for name, r in rows.items()}
+                + (() if target is None else (target[r],)) for name, r in rows.items()}

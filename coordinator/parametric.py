@@ -170,7 +170,11 @@ class ParametricSettings:
     interior_max_rounds : int
         Rounds of the interior-point start at most.
     interior_tol : float
-        Its relative tolerance (coupling and local residuals, complementarity gap).
+        Its relative tolerance (coupling and local residuals, complementarity gap). With
+        the local correctors of :mod:`agents.qp.interior_point`, on six cold water QPs
+        1e-8, 1e-7, 1e-6, 1e-5, 1e-4 and 1e-3 took 103, 95, 90, 83, 89 and 107 rounds in
+        all (the exact engine's included), and 120 random QPs of every definite and
+        singular kind 2,133 at 1e-7 against 1,875 at 1e-5.
     interior_centring : float
         Its centring parameter (each step aims at this times the mean complementarity).
     stall_restart : int
@@ -178,12 +182,12 @@ class ParametricSettings:
         of its best, restart once from the multipliers the interior-point method
         reaches from the current ones (0: never). Path following crosses no kinks:
         from zeros two hunt instances with one Hessian entry times 1e6 (optimal
-        multipliers 1e4 to 1e5) crawled for 500 rounds and are optimal in 112 and 210
-        with it; of 600 such instances one more is optimal (190 rounds, where the
-        resyncs had failed after 269) and one takes 85 rounds instead of 177. After 20
-        steps instead, that resync failure stays. No other solve measured changed: 150
-        random instances of every family, 4,800 scaled hunt solves, 600 infeasible
-        ones, the Barcelona-size closed loops.
+        multipliers 1e4 to 1e5) crawled for 500 rounds and are optimal in 79 and 217
+        with it (49 and 64 after 20 steps, 129 and 261 after 100); of 600 more such
+        instances it changed two (177 rounds to 85; a failed resync after 269 rounds
+        to one after 148). When it came (commit 1ddc2e1) no other solve measured
+        changed: 150 random instances of every family, 4,800 scaled hunt solves, 600
+        infeasible ones, the Barcelona-size closed loops.
     """
 
     max_iterations: int = 500
@@ -211,7 +215,7 @@ class ParametricSettings:
     undamped_after_kinks: int = 3
     cold_start: str = "none"
     interior_max_rounds: int = 60
-    interior_tol: float = 1e-7
+    interior_tol: float = 1e-5
     interior_centring: float = 0.1
     stall_restart: int = 50
 
@@ -344,13 +348,18 @@ class ParametricCoordinator:
 
     def _round(self, method: str, args: dict[str, tuple], counters: _Counters) -> dict[str, Any]:
         replies = self._call(method, args, counters)
+        self._tally(method, replies, counters)
+        return replies
+
+    def _tally(self, method: str, replies: dict[str, Any], counters: _Counters) -> None:
+        """Count the answers of a round (those served from the last piece, the active-set
+        changes and, for pieces, the solves)."""
         changed = sum(1 for r in replies.values() if r.changes > 0)
         counters.agent_answers += len(replies)
         counters.served += len(replies) - changed
         counters.active_set_changes += sum(r.changes for r in replies.values())
         if method == "piece":
             self._count_solves(changed, counters)
-        return replies
 
     def _count_solves(self, solved: int, counters: _Counters) -> None:
         """An agent solves in a round when its piece at the accepted point is a new one."""
@@ -384,8 +393,18 @@ class ParametricCoordinator:
 
     def _from_interior_point(self, lam: np.ndarray, counters: _Counters) -> np.ndarray:
         """Run the interior-point method from ``lam`` and return the multipliers it reached
-        (``lam`` when it did not converge); the Newton steps' state starts afresh there."""
+        (``lam`` when it did not converge), with every agent's piece there; the Newton
+        steps' state starts afresh."""
         self._interior = self._interior_start(lam, counters)
+        pieces = self._interior.pieces
+        if pieces is not None:
+            # Answered with the last blocks: the piece round, ahead (no round of its own).
+            self._commit = None
+            self._tally("piece", pieces, counters)
+            for piece in pieces.values():
+                self.model.set_piece(piece)
+        else:
+            self._pieces(self._interior.lam, counters)
         if self._interior.converged:
             # Its multipliers are optimal to its tolerance: the first Newton direction is
             # undamped on the curved rows, as after a full step across no kink (damped, it
@@ -436,7 +455,6 @@ class ParametricCoordinator:
                 self._restarted = True
                 counters.coordinator_time_s += time.perf_counter() - t0
                 lam = self._from_interior_point(lam, counters)
-                self._pieces(lam, counters)
                 best, stalled = np.inf, 0
                 last_full_newton = False
                 continue
@@ -688,7 +706,8 @@ class ParametricCoordinator:
         try:
             if lam0 is None and self.settings.cold_start == "interior_point":
                 lam = self._from_interior_point(lam, counters)
-            self._pieces(lam, counters)
+            else:
+                self._pieces(lam, counters)
             while True:
                 lam = self._newton(lam, counters)
                 counters.dual_value = self.model.dual_value(lam)

@@ -146,6 +146,12 @@ def check_answer(name: str, rows: np.ndarray, n_vars: int | None, method: str,
         if answer.gap < 0 or answer.pairs < 0 or not (0.0 <= answer.primal_step <= 1.0
                                                       and 0.0 <= answer.dual_step <= 1.0):
             raise ReplyMismatchError("gap", "negative gap or pairs, or a step outside [0, 1]")
+        piece_at = request.get("piece_at")
+        if (piece_at is None) != (answer.piece is None):
+            raise ReplyMismatchError("piece", "a piece with an interior block not asked for, "
+                                     "or none where it was")
+        if piece_at is not None:
+            check_answer(name, rows, n_vars, "piece", {"lam": piece_at}, answer.piece)
     elif method in ("support", "recenter", "ray") and (not isinstance(answer, float)
                                                 or np.isnan(answer)):
         # support may be -inf (an unbounded direction); a NaN is never an answer

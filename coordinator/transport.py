@@ -23,7 +23,8 @@ Methods an agent serves (the ``method`` argument of :meth:`AgentTransport.call`)
 ``"recenter"``  args ``()``              -> float       (proximal step: max |x - old centre|)
 ``"support"``   args ``(y,)``            -> float       (min y'M x over the local set)
 ``"ray"``       args ``(d,)``            -> float       (violation of d as a recession ray)
-``"interior"``  args ``(lam, direction, mu)`` -> SchurBlock (interior-point cold start)
+``"interior"``  args ``(lam, direction, mu[, piece_at])`` -> SchurBlock (interior-point
+                cold start; with ``piece_at`` also the exact piece there)
 """
 
 from __future__ import annotations

@@ -61,7 +61,7 @@ from protocol.codec import (
 from protocol.rejections import sender_of
 
 #: Version of the wire protocol; bumped on any incompatible change of a message.
-PROTOCOL_VERSION = 3
+PROTOCOL_VERSION = 4
 
 #: Methods an agent serves (same names as :data:`coordinator.transport.AGENT_METHODS`).
 AgentMethod = Literal["piece", "trace", "point", "augmented", "primal", "recenter", "support",
@@ -250,6 +250,7 @@ class SchurBlockMsg(BaseModel):
     cost: float
     primal_step: float
     dual_step: float
+    piece: PieceMsg | None = None
 
 
 class VectorUpdate(BaseModel):
@@ -358,6 +359,7 @@ class SolveRequest(Message):
     target: Array | None = None
     rho: float | None = None
     mu: float | None = None
+    piece_at: Array | None = None
 
 
 class PieceReply(Message):

@@ -8,7 +8,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from agents.qp.wire import block_from_msg, block_to_msg
@@ -151,6 +151,61 @@ def test_a_block_travels_exactly_and_a_wrong_one_is_rejected():
         with pytest.raises(ReplyMismatchError) as err:
             check_answer(name, rows, n_vars, "interior", request, bad)
         assert err.value.field == field
+
+
+def test_a_block_with_its_piece_travels_and_a_piece_not_asked_for_is_rejected():
+    problem = random_problem(3, 8, 4, seed=2, kind="generic")
+    with InProcessTransport(problem) as transport:
+        name = transport.names[0]
+        rows = transport.rows[name]
+        lam = np.linspace(-1.0, 1.0, rows.size)
+        block = transport.call("interior", {name: (lam, None, 0.0, lam + 0.5)})[name]
+        n_vars = transport.agent(name).subproblem.n_vars
+    assert block.piece is not None
+    back = block_from_msg(block_to_msg(block))
+    for field in dataclasses.fields(block.piece):
+        assert np.array_equal(getattr(back.piece, field.name), getattr(block.piece, field.name))
+    asked = {"lam": lam, "direction": None, "mu": 0.0, "piece_at": lam + 0.5}
+    check_answer(name, rows, n_vars, "interior", asked, back)
+    bad_cases = [
+        ({**asked, "piece_at": None}, back, "piece"),
+        (asked, dataclasses.replace(back, piece=None), "piece"),
+        ({**asked, "piece_at": lam}, back, "lam"),
+    ]
+    for request, answer, field in bad_cases:
+        with pytest.raises(ReplyMismatchError) as err:
+            check_answer(name, rows, n_vars, "interior", request, answer)
+        assert err.value.field == field
+
+
+@given(**_SIZES, kind=st.sampled_from(_DEFINITE_KINDS))
+def test_the_last_blocks_carry_the_exact_pieces_of_the_hand_over(subsystems, size,
+                                                                  coupling, seed, kind):
+    problem = random_problem(subsystems, size, coupling, seed=seed, kind=kind)
+    start = _start(problem)
+    assume(start.converged and start.pieces is not None)
+    # The pieces the exact engine starts from are those of fresh agents at the hand-over.
+    with InProcessTransport(problem) as fresh:
+        pieces = fresh.call("piece", {name: (start.lam[r], None)
+                                      for name, r in fresh.rows.items()})
+    for name, piece in pieces.items():
+        handed = start.pieces[name]
+        assert np.array_equal(handed.lam, start.lam[fresh.rows[name]])
+        scale = 1.0 + np.max(np.abs(piece.Q), initial=0.0)
+        assert np.max(np.abs(handed.Q - piece.Q), initial=0.0) <= 1e-8 * scale
+        assert np.max(np.abs(handed.gradient - piece.gradient), initial=0.0) <= 1e-8 * (
+            1.0 + np.max(np.abs(piece.gradient), initial=0.0))
+        assert abs(handed.value - piece.value) <= 1e-8 * (1.0 + abs(piece.value))
+
+
+def test_the_exact_engine_takes_no_piece_round_of_its_own_after_the_start():
+    problem = random_problem(4, 10, 5, seed=0, kind="generic")
+    with InProcessTransport(problem) as transport:
+        result = solve_parametric(transport, problem.n, INTERIOR)
+    assert result.status == "optimal" and result.info["interior_converged"]
+    # Every round after the start is a ray: its first piece round came with the blocks.
+    assert result.iterations == (result.info["interior_rounds"] + result.info["newton_steps"]
+                                 + result.info["extension_rounds"])
 
 
 def test_a_step_without_a_start_is_a_protocol_error():

@@ -32,6 +32,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from agents.qp.local_qp import LocalQP
+from agents.qp.piece import DualPiece
 
 __all__ = ["FRACTION_TO_BOUNDARY", "BarrierBlock", "InteriorPointIterate", "SchurBlock"]
 
@@ -95,6 +96,10 @@ class SchurBlock:
         Local cost at the current iterate (the scale of the gap).
     primal_step, dual_step : float
         Step lengths of the step that led here (1 for a start).
+    piece : DualPiece or None
+        The exact dual piece at the multipliers the request named (``piece_at`` of
+        :meth:`agents.qp.local_agent.LocalAgent.interior`), when it named them: the
+        coordinator's first piece round after the start, answered ahead.
     """
 
     agent: str
@@ -110,6 +115,7 @@ class SchurBlock:
     cost: float
     primal_step: float
     dual_step: float
+    piece: DualPiece | None = None
 
 
 class BarrierBlock(NamedTuple):

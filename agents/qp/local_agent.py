@@ -401,7 +401,7 @@ class LocalAgent:
                             coupling=self._M @ x, kkt_residual=residual)
 
     def interior(self, lam: np.ndarray, direction: np.ndarray | None = None,
-                 mu: float = 0.0) -> SchurBlock:
+                 mu: float = 0.0, piece_at: np.ndarray | None = None) -> SchurBlock:
         """One iteration of the distributed interior-point cold start.
 
         Parameters
@@ -415,6 +415,10 @@ class LocalAgent:
             along its Newton direction for it and for ``mu``.
         mu : float
             Centring target of the step.
+        piece_at : (t,) ndarray, optional
+            Multipliers at which to answer the exact dual piece as well (``piece`` of
+            the block): the coordinator names them when it expects this block to end
+            the start, and its first piece round after it is then answered ahead.
 
         Returns
         -------
@@ -428,6 +432,8 @@ class LocalAgent:
             when the KKT system cannot be factorized or the iterate is not finite.
         """
         lam = self._check_lam(lam)
+        if piece_at is not None:
+            piece_at = self._check_lam(piece_at, "piece_at")
         primal = dual = 1.0
         if direction is not None:
             direction = self._check_lam(direction, "direction")
@@ -455,8 +461,9 @@ class LocalAgent:
             raise AgentError(self.name, "solver", "interior-point start: the iterate is not "
                              "finite")
         self._interior = (it, view)
+        piece = None if piece_at is None else self.piece(piece_at)
         return SchurBlock(agent=self.name, rows=self.rows, lam=view, pairs=it.pairs,
-                          primal_step=primal, dual_step=dual, **parts._asdict())
+                          primal_step=primal, dual_step=dual, piece=piece, **parts._asdict())
 
     def augmented(self, target: np.ndarray, rho: float) -> DualPoint:
         """Solve ``min J(x) + rho/2 |M x - target|^2`` over the local set (for ADMM).

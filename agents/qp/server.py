@@ -449,8 +449,9 @@ class AgentServer:
             if msg.lam is None:
                 raise ProtocolError("interior request without lam", "lam")
             direction = None if msg.direction is None else np.asarray(msg.direction, dtype=float)
+            piece_at = None if msg.piece_at is None else np.asarray(msg.piece_at, dtype=float)
             block = agent.interior(np.asarray(msg.lam, dtype=float), direction,
-                                   0.0 if msg.mu is None else float(msg.mu))
+                                   0.0 if msg.mu is None else float(msg.mu), piece_at)
             return InteriorReply(request_id=rid, block=block_to_msg(block))
         if method == "augmented":
             if msg.target is None or msg.rho is None:

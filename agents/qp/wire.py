@@ -80,7 +80,9 @@ def primal_from_msg(msg: PrimalMsg) -> PrimalReport:
 
 def block_to_msg(block: SchurBlock) -> SchurBlockMsg:
     """Wire form of an interior-point block."""
-    return SchurBlockMsg(**{name: getattr(block, name) for name in SchurBlockMsg.model_fields})
+    values = {name: getattr(block, name) for name in SchurBlockMsg.model_fields}
+    values["piece"] = None if block.piece is None else piece_to_msg(block.piece)
+    return SchurBlockMsg(**values)
 
 
 def block_from_msg(msg: SchurBlockMsg) -> SchurBlock:
@@ -89,4 +91,5 @@ def block_from_msg(msg: SchurBlockMsg) -> SchurBlock:
     for name in ("gap", "residual", "cost", "primal_step", "dual_step"):
         values[name] = float(values[name])
     values["pairs"] = int(values["pairs"])
+    values["piece"] = None if msg.piece is None else piece_from_msg(msg.piece)
     return SchurBlock(**values)
