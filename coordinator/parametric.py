@@ -172,7 +172,7 @@ class ParametricSettings:
     interior_tol : float
         Its relative tolerance (coupling and local residuals, complementarity gap). With
         the local correctors of :mod:`agents.qp.interior_point`, on six cold water QPs
-        1e-8, 1e-7, 1e-6, 1e-5, 1e-4 and 1e-3 took 103, 95, 90, 83, 89 and 107 rounds in
+        1e-8, 1e-7, 1e-6, 1e-5, 1e-4 and 1e-3 took 103, 95, 90, 85, 89 and 107 rounds in
         all (the exact engine's included), and 120 random QPs of every definite and
         singular kind 2,133 at 1e-7 against 1,875 at 1e-5.
     interior_centring : float

@@ -70,7 +70,7 @@ def test_the_start_reaches_multipliers_of_nearly_optimal_dual_value(subsystems, 
     gap = reference.objective - _dual_value(problem, start.lam)
     scale = 1.0 + abs(reference.objective)
     # Weak duality holds at any multipliers; the start's are optimal to its tolerance.
-    assert -1e-8 * scale <= gap <= 1e-6 * scale
+    assert -1e-8 * scale <= gap <= INTERIOR.interior_tol * scale
 
 
 @given(**_SIZES, kind=st.sampled_from(FEASIBLE_KINDS))
