@@ -128,14 +128,21 @@ def test_the_default_starts_at_zeros():
     assert result.info["interior_rounds"] == 0
 
 
-def test_a_block_travels_exactly_and_a_wrong_one_is_rejected():
+def _first_block(*piece_shift: float):
+    """The first interior block of one agent of a small instance (with its piece at
+    ``lam`` plus the shift, when given), the agent's name, rows, ``lam`` and size."""
     problem = random_problem(3, 8, 4, seed=2, kind="generic")
     with InProcessTransport(problem) as transport:
         name = transport.names[0]
         rows = transport.rows[name]
         lam = np.linspace(-1.0, 1.0, rows.size)
-        block = transport.call("interior", {name: (lam, None, 0.0)})[name]
-        n_vars = transport.agent(name).subproblem.n_vars
+        extra = tuple(lam + shift for shift in piece_shift)
+        block = transport.call("interior", {name: (lam, None, 0.0, *extra)})[name]
+        return block, name, rows, lam, transport.agent(name).subproblem.n_vars
+
+
+def test_a_block_travels_exactly_and_a_wrong_one_is_rejected():
+    block, name, rows, lam, n_vars = _first_block()
     back = block_from_msg(block_to_msg(block))
     for field in dataclasses.fields(block):
         assert np.array_equal(getattr(back, field.name), getattr(block, field.name))
@@ -154,13 +161,7 @@ def test_a_block_travels_exactly_and_a_wrong_one_is_rejected():
 
 
 def test_a_block_with_its_piece_travels_and_a_piece_not_asked_for_is_rejected():
-    problem = random_problem(3, 8, 4, seed=2, kind="generic")
-    with InProcessTransport(problem) as transport:
-        name = transport.names[0]
-        rows = transport.rows[name]
-        lam = np.linspace(-1.0, 1.0, rows.size)
-        block = transport.call("interior", {name: (lam, None, 0.0, lam + 0.5)})[name]
-        n_vars = transport.agent(name).subproblem.n_vars
+    block, name, rows, lam, n_vars = _first_block(0.5)
     assert block.piece is not None
     back = block_from_msg(block_to_msg(block))
     for field in dataclasses.fields(block.piece):
