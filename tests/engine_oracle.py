@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from coordinator.baselines.centralized import solve_centralized
@@ -90,3 +92,12 @@ def assert_matches(result: SolveResult, reference: SolveResult, compare_x: bool)
         for mine, theirs in zip(result.x, reference.x, strict=True):
             x_scale = 1.0 + float(np.max(np.abs(theirs), initial=0.0))
             assert float(np.max(np.abs(mine - theirs), initial=0.0)) <= 1e-5 * x_scale
+
+
+def with_stiff_entry(problem: CoupledProblem, i: int, j: int) -> CoupledProblem:
+    """``problem`` with entry ``(j, j)`` of agent ``i``'s Hessian times 1e6 (1e6 if 0)."""
+    H = as_dense(problem.subproblems[i].H).copy()
+    H[j, j] = H[j, j] * 1e6 if H[j, j] else 1e6
+    subs = list(problem.subproblems)
+    subs[i] = dataclasses.replace(subs[i], H=H)
+    return CoupledProblem(subs, problem.n)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import subprocess
 import sys
@@ -11,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from plants.random_qp import random_problem
-from protocol.problem import CoupledProblem, as_dense
 from protocol.qpformat import save_problem
+from tests.engine_oracle import with_stiff_entry
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -65,12 +64,9 @@ def test_the_interior_point_start_is_a_flag_of_solve(tmp_path):
 
 def test_solve_says_when_the_exact_steps_stalled_into_the_interior_point_method(tmp_path):
     # One Hessian entry times 1e6: the exact steps from zeros crawl (tests of the engine).
-    problem = random_problem(2, 4, 9, seed=79008, kind="psd")
-    H = as_dense(problem.subproblems[0].H).copy()
-    H[0, 0] = H[0, 0] * 1e6 if H[0, 0] else 1e6
-    subs = [dataclasses.replace(problem.subproblems[0], H=H), *problem.subproblems[1:]]
+    problem = with_stiff_entry(random_problem(2, 4, 9, seed=79008, kind="psd"), 0, 0)
     path = tmp_path / "p.json"
-    save_problem(CoupledProblem(subs, problem.n), path)
+    save_problem(problem, path)
     par = json.loads(_run("solve", str(path), "--json").stdout)
     cen = json.loads(_run("solve", str(path), "--method", "centralized", "--json").stdout)
     assert par["status"] == "optimal"

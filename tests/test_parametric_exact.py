@@ -16,7 +16,13 @@ from coordinator.parametric import ParametricSettings, solve_parametric
 from coordinator.transport import InProcessTransport
 from plants.random_qp import FEASIBLE_KINDS, random_problem
 from protocol.problem import CoupledProblem, as_dense, make_subproblem
-from tests.engine_oracle import UNIQUE_X_KINDS, assert_matches, max_local_violation, oracle
+from tests.engine_oracle import (
+    UNIQUE_X_KINDS,
+    assert_matches,
+    max_local_violation,
+    oracle,
+    with_stiff_entry,
+)
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -422,20 +428,11 @@ def test_the_reach_of_a_lengthened_ray_carries_into_the_next_directions():
     assert result.iterations <= 250
 
 
-def _with_stiff_entry(problem, i, j):
-    """``problem`` with entry ``(j, j)`` of agent ``i``'s Hessian times 1e6 (1e6 if 0)."""
-    H = as_dense(problem.subproblems[i].H).copy()
-    H[j, j] = H[j, j] * 1e6 if H[j, j] else 1e6
-    subs = list(problem.subproblems)
-    subs[i] = dataclasses.replace(subs[i], H=H)
-    return CoupledProblem(subs, problem.n)
-
-
 def test_a_kink_at_the_start_of_a_ray_leaves_the_damping_as_it_was():
     # Optimal multipliers at 3e5 from zeros: full steps (the damping's scale grown) and
     # steps stopped by a kink 1e-9 into their ray (the scale shrunk again) alternated,
     # 87 of the 240,000 to climb gained every two rounds, no optimum in 500 rounds.
-    problem = _with_stiff_entry(random_problem(3, 4, 5, seed=20489, kind="mixed"), 0, 0)
+    problem = with_stiff_entry(random_problem(3, 4, 5, seed=20489, kind="mixed"), 0, 0)
     result = _optimal_as_clarabel(problem, 1e-8)
     assert result.iterations <= 150
 
@@ -446,7 +443,7 @@ def test_a_crawl_of_the_exact_steps_restarts_from_the_interior_point_method(
         kind, subsystems, size, coupling, seed):
     # Optimal multipliers at 1e4 to 1e5 from zeros: the steps crawled for 500 rounds
     # (the first reached a dual of 2.2e4 of 5.7e4, the second 1,077 of 12,885).
-    problem = _with_stiff_entry(random_problem(subsystems, size, coupling, seed=seed,
+    problem = with_stiff_entry(random_problem(subsystems, size, coupling, seed=seed,
                                                kind=kind), 0, 0)
     result = _optimal_as_clarabel(problem, 1e-8)
     assert result.info["stall_restart"]
@@ -461,7 +458,7 @@ def test_one_stiff_variable_does_not_slow_every_flat_direction(kind, subsystems,
     # One Hessian entry times 1e6 in a singular agent: with the proximal weight scaled by
     # the largest diagonal entry the flat directions moved by |slope| / 1e4 a round and
     # the proximal rounds did not settle after 100 (-10.50 against -10.86 for the first).
-    problem = _with_stiff_entry(random_problem(subsystems, size, coupling, seed=seed,
+    problem = with_stiff_entry(random_problem(subsystems, size, coupling, seed=seed,
                                                kind=kind), *stiff)
     result = _optimal_as_clarabel(problem, 1e-7)
     assert result.info["proximal_rounds"] <= 30
